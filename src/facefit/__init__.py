@@ -1,0 +1,42 @@
+"""facefit: personalise statistical 3D face models to real scans, then track and animate.
+
+Public API::
+
+    import facefit
+    model = facefit.load_model("default")
+    result = facefit.personalize(model, ["neutral.ply", "smile.ply"])
+    result.model.save("me.npz")
+    frames = facefit.track(result.model, ["frame0001.ply", ...])
+"""
+
+from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
+from facefit.models import FaceModel, LinearFaceModel, MultilinearFaceModel, load_model
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "FaceModel",
+    "FacefitError",
+    "FileFormatError",
+    "FittingError",
+    "InvalidInputError",
+    "LinearFaceModel",
+    "MultilinearFaceModel",
+    "__version__",
+    "load_model",
+    "personalize",
+    "track",
+]
+
+
+def __getattr__(name: str):
+    # The fitting stack imports libigl and the sparse solvers; keep `import facefit` light.
+    if name == "personalize":
+        from facefit.fitting.personalize import personalize
+
+        return personalize
+    if name == "track":
+        from facefit.fitting.tracking import track
+
+        return track
+    raise AttributeError(f"module 'facefit' has no attribute {name!r}")

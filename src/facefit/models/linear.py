@@ -1,0 +1,80 @@
+"""Linear face models: ``M(θ, ψ) = S + Σ θ_i U_i + Σ ψ_j V_j``."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from facefit.errors import InvalidInputError
+from facefit.models.base import FaceModel
+
+
+class LinearFaceModel(FaceModel):
+    """A PCA identity space plus additive expression blendshapes.
+
+    Parameters
+    ----------
+    mean : (N, 3) array_like
+        Mean shape ``S`` in mm.
+    faces : (F, 3) array_like of int
+        Triangles.
+    identity_basis : (N, 3, n_id) array_like
+        Identity offsets ``U`` in mm per unit coefficient (scaled so that coefficients
+        follow the source model's convention).
+    expression_basis : (N, 3, n_ex) array_like
+        Expression offsets ``V`` in mm per unit weight.
+    **kwargs
+        Names, priors, landmarks, regions, identity, metadata: see :class:`FaceModel`.
+    """
+
+    kind = "linear"
+
+    def __init__(self, mean, faces, identity_basis, expression_basis, **kwargs):
+        mean = np.asarray(mean, dtype=np.float64)
+        self.identity_basis = np.ascontiguousarray(identity_basis, dtype=np.float64)
+        self.expression_basis = np.ascontiguousarray(expression_basis, dtype=np.float64)
+        for what, basis in (("identity", self.identity_basis),
+                            ("expression", self.expression_basis)):
+            if basis.ndim != 3 or basis.shape[:2] != mean.shape:
+                raise InvalidInputError(
+                    f"{what} basis must have shape (N, 3, n) = ({len(mean)}, 3, n), "
+                    f"got {basis.shape}"
+                )
+        kwargs.setdefault("identity_names",
+                          [f"identity{i:03d}" for i in range(self.identity_basis.shape[2])])
+        kwargs.setdefault("expression_names",
+                          [f"expression{i:03d}" for i in range(self.expression_basis.shape[2])])
+        super().__init__(mean, faces, **kwargs)
+        if self.identity_basis.shape[2] != self.n_identity:
+            raise InvalidInputError(f"{self.n_identity} identity names for "
+                                    f"{self.identity_basis.shape[2]} identity components")
+        if self.expression_basis.shape[2] != self.n_expression:
+            raise InvalidInputError(f"{self.n_expression} expression names for "
+                                    f"{self.expression_basis.shape[2]} expression components")
+
+    def instance(self, identity=None, expression=None) -> np.ndarray:
+        theta = self.identity_vector(identity)
+        psi = self.expression_vector(expression)
+        return self.mean + self.identity_basis @ theta + self.expression_basis @ psi
+
+    def identity_jacobian(self, identity=None, expression=None) -> np.ndarray:
+        return self.identity_basis
+
+    def expression_jacobian(self, identity=None, expression=None) -> np.ndarray:
+        return self.expression_basis
+
+    def _map_vertices(self, operator: sp.spmatrix, faces: np.ndarray) -> LinearFaceModel:
+        n_new = operator.shape[0]
+
+        def apply(basis: np.ndarray) -> np.ndarray:
+            n = basis.shape[2]
+            return (operator @ basis.reshape(self.n_vertices, 3 * n)).reshape(n_new, 3, n)
+
+        return LinearFaceModel(
+            operator @ self.mean, faces, apply(self.identity_basis),
+            apply(self.expression_basis),
+            identity_names=self.identity_names, expression_names=self.expression_names,
+            identity_prior=self.identity_prior, expression_prior=self.expression_prior,
+            landmarks=self.landmarks, regions=self.regions, identity=self.identity,
+            metadata=self.metadata,
+        )

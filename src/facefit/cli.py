@@ -100,6 +100,76 @@ def info_command(
     out.print(table)
 
 
+@app.command("animate")
+@handle_errors
+def animate_command(
+    model: Annotated[str, typer.Option(
+        "--model", "-m", help="Model: built-in name or file (e.g. personalized.npz).")],
+    weights: Annotated[Path, typer.Option(
+        "--weights", "-w",
+        help="Expression curves: facefit coefficients.csv or a Live Link Face CSV.")],
+    output: Annotated[Path, typer.Option(
+        "--output", "-o", help="OUT.glb, OUT.gltf, or a folder for a mesh sequence.")],
+    fps: Annotated[float, typer.Option(
+        help="Frame rate of coefficients.csv rows / of Live Link timecodes.")] = 30.0,
+    fmt: Annotated[str | None, typer.Option(
+        "--format", help="gltf, obj-seq or ply-seq (default: from the -o suffix).")] = None,
+    embed: Annotated[bool, typer.Option(
+        help="For .gltf: embed the buffer instead of writing OUT.bin.")] = False,
+    verbose: Verbose = False,
+) -> None:
+    """Animate a model with expression curves: a glTF morph-target rig or a mesh sequence.
+
+    glTF positions are in metres (glTF's unit); mesh sequences stay in millimetres.
+    """
+    from facefit.animation import (
+        map_curves_to_model,
+        read_curves,
+        write_gltf,
+        write_mesh_sequence,
+    )
+    from facefit.errors import InvalidInputError
+    from facefit.models import load_model
+
+    _setup_logging(verbose)
+    say = functools.partial(out.print, highlight=False, soft_wrap=True)
+    suffix = output.suffix.lower()
+    if fmt is None:
+        if suffix not in (".glb", ".gltf"):
+            raise InvalidInputError(f"cannot tell the format from {output}: use a .glb or "
+                                    ".gltf name, or pass --format obj-seq|ply-seq")
+        fmt = "gltf"
+    if fmt not in ("gltf", "obj-seq", "ply-seq"):
+        raise InvalidInputError(f"--format must be gltf, obj-seq or ply-seq, got {fmt!r}")
+    if fmt == "gltf" and suffix not in (".glb", ".gltf"):
+        raise InvalidInputError(f"--format gltf needs an output ending in .glb or .gltf, "
+                                f"got {output}")
+    if fmt != "gltf" and (suffix in (".glb", ".gltf") or output.is_file()):
+        raise InvalidInputError(f"--format {fmt} writes a folder; {output} is a file name")
+    curves = read_curves(weights, fps=fps)
+    face_model = load_model(model)
+    mapped = map_curves_to_model(curves, face_model)
+    if fmt == "gltf":
+        result = write_gltf(face_model, mapped.weights, mapped.times, output,
+                            embed_buffer=embed)
+        written = " + ".join(str(f) for f in result.files)
+        say(f"wrote {written}: {result.n_vertices:,} vertices, "
+            f"{len(result.target_names)} morph targets, {result.n_frames} keyframes "
+            f"({result.duration:.2f} s), positions in metres")
+    else:
+        kind = fmt.removesuffix("-seq")
+        seq = write_mesh_sequence(face_model, mapped.weights, output, format=kind, fps=fps,
+                                  times=mapped.times)
+        say(f"wrote {output}: {len(seq.files)} {kind.upper()} frames + {seq.sidecar.name} "
+            f"({face_model.n_vertices:,} vertices, mm)")
+    used = len(curves.names) - len(mapped.unmapped)
+    say(f"curves: {used} of {len(curves.names)} columns mapped onto "
+        f"{face_model.n_expression - len(mapped.missing)} of {face_model.n_expression} "
+        "expressions")
+    if mapped.unmapped:
+        say(f"unmapped columns (ignored): {', '.join(mapped.unmapped)}")
+
+
 def main() -> None:  # pragma: no cover - console-script entry point
     app()
 

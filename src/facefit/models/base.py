@@ -298,7 +298,7 @@ class FaceModel(ABC):
 
     # -------------------------------------------------------------------- I/O
     def save(self, path: str | PathLike) -> None:
-        """Write the model in facefit's native ``.npz`` format (see :mod:`facefit.models.native`)."""
+        """Write the model in facefit's native ``.npz`` (see :mod:`facefit.models.native`)."""
         from facefit.models.native import save_native
 
         save_native(self, path)

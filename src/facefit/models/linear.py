@@ -58,9 +58,15 @@ class LinearFaceModel(FaceModel):
         return self.mean + self.identity_basis @ theta + self.expression_basis @ psi
 
     def identity_jacobian(self, identity=None, expression=None) -> np.ndarray:
+        # Constant, but the arguments are still checked so that both model kinds reject
+        # the same bad input.
+        self.identity_vector(identity)
+        self.expression_vector(expression)
         return self.identity_basis
 
     def expression_jacobian(self, identity=None, expression=None) -> np.ndarray:
+        self.identity_vector(identity)
+        self.expression_vector(expression)
         return self.expression_basis
 
     def _map_vertices(self, operator: sp.spmatrix, faces: np.ndarray) -> LinearFaceModel:

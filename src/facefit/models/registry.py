@@ -6,7 +6,7 @@ from importlib import resources
 from os import PathLike
 from pathlib import Path
 
-from facefit.errors import FileFormatError
+from facefit.errors import FileFormatError, InvalidInputError
 from facefit.models.base import FaceModel
 
 #: Built-in model names and the package data file each one loads.
@@ -42,13 +42,26 @@ def load_model(name_or_path: str | PathLike, **options) -> FaceModel:
     from facefit.models.native import is_native, load_native
 
     if isinstance(name_or_path, str) and name_or_path in BUILTIN_MODELS:
-        return load_native(builtin_model_path(name_or_path), **options)
+        _no_options(name_or_path, options)
+        path = builtin_model_path(name_or_path)
+        if not path.is_file():
+            raise FileFormatError(path, f"built-in model {name_or_path!r} is not installed "
+                                        "(its package data file is missing)")
+        return load_native(path)
     path = Path(name_or_path)
     if not path.exists():
         known = ", ".join(sorted(BUILTIN_MODELS))
         raise FileFormatError(path, f"no such file or folder (built-in models: {known})")
     if path.is_dir():
-        return formats.ict.load_ict(path, **options)
+        return formats.call_loader(formats.ict.load_ict, path, options)
     if is_native(path):
-        return load_native(path, **options)
+        _no_options(path, options)
+        return load_native(path)
     return formats.load_by_sniffing(path, **options)
+
+
+def _no_options(what, options: dict) -> None:
+    """facefit's own models take no loader options; say so instead of ignoring them."""
+    if options:
+        raise InvalidInputError(f"{what} is a facefit model, which takes no loader options; "
+                                f"got {sorted(options)}")

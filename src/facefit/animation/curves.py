@@ -1,0 +1,350 @@
+"""Expression curves: per-frame blendshape weights read from CSV files.
+
+Two layouts are recognised from the header:
+
+facefit ``coefficients.csv`` (written by ``facefit track``)
+    ``frame,scale,rotvec_x,rotvec_y,rotvec_z,translation_x,translation_y,translation_z``,
+    then one column per model expression name. ``frame`` is a label (the frame's file
+    stem). An optional ``time`` column gives seconds; without it frame ``k`` (0-based) is
+    at ``k / fps``.
+
+Apple Live Link Face CSV (Epic's iOS app)
+    ``Timecode,BlendShapeCount``, the 52 ARKit names in PascalCase (``EyeBlinkLeft`` ...),
+    then the head and eye rotations ``HeadYaw ... RightEyeRoll``. ``Timecode`` is
+    ``HH:MM:SS:FF.fff``: frame ``FF`` at ``fps`` frames per second plus the sub-frame
+    fraction ``.fff``. Times are shifted so that the first row is at 0 s.
+
+Pose columns (facefit's similarity transform, Live Link's head/eye rotations) are kept
+apart from the expression weights in :attr:`ExpressionCurves.pose`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import math
+import re
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+
+from facefit.animation.names import LIVE_LINK_NAMES, LIVE_LINK_POSE_NAMES, NameMap, name_map
+from facefit.errors import FileFormatError, InvalidInputError
+from facefit.models.base import FaceModel
+
+log = logging.getLogger(__name__)
+
+#: Pose columns of facefit's ``coefficients.csv``, after ``frame``.
+FACEFIT_POSE_NAMES: tuple[str, ...] = (
+    "scale", "rotvec_x", "rotvec_y", "rotvec_z",
+    "translation_x", "translation_y", "translation_z",
+)
+
+_TIMECODE = re.compile(r"^\s*(\d+):(\d{1,2}):(\d{1,2})[:;](\d+)(\.\d+)?\s*$")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpressionCurves:
+    """Expression weights over time.
+
+    Attributes
+    ----------
+    times : (T,) float64
+        Seconds, strictly increasing, starting where the file starts (0 for Live Link).
+    names : list of str
+        One name per weight column, spelled as in the file.
+    weights : (T, n) float64
+        Blendshape weights (usually in ``[0, 1]``).
+    pose_names : list of str
+        Names of the pose columns (not blendshapes).
+    pose : (T, k) float64
+        Pose values (facefit: scale, rotation vector in radians, translation in the frame's
+        units; Live Link: head/eye yaw, pitch, roll).
+    frames : list of str
+        A label per row: facefit's ``frame`` column or Live Link's timecode.
+    source : str
+        The file read ("" when built in memory).
+    fmt : str
+        ``"facefit"``, ``"live_link"`` or ``"array"``.
+    """
+
+    times: np.ndarray
+    names: list[str]
+    weights: np.ndarray
+    pose_names: list[str] = dataclasses.field(default_factory=list)
+    pose: np.ndarray | None = None
+    frames: list[str] = dataclasses.field(default_factory=list)
+    source: str = ""
+    fmt: str = "array"
+
+    def __post_init__(self):
+        times = np.asarray(self.times, dtype=np.float64).reshape(-1)
+        weights = np.asarray(self.weights, dtype=np.float64)
+        names = [str(n) for n in self.names]
+        if weights.ndim != 2 or weights.shape != (times.size, len(names)):
+            raise InvalidInputError(f"weights must have shape (T, n) = ({times.size}, "
+                                    f"{len(names)}), got {weights.shape}")
+        pose = (np.zeros((times.size, 0)) if self.pose is None
+                else np.asarray(self.pose, dtype=np.float64))
+        if pose.shape != (times.size, len(self.pose_names)):
+            raise InvalidInputError(f"pose must have shape ({times.size}, "
+                                    f"{len(self.pose_names)}), got {pose.shape}")
+        check_times(times)
+        object.__setattr__(self, "times", times)
+        object.__setattr__(self, "weights", weights)
+        object.__setattr__(self, "names", names)
+        object.__setattr__(self, "pose", pose)
+        object.__setattr__(self, "pose_names", [str(n) for n in self.pose_names])
+        object.__setattr__(self, "frames", [str(f) for f in self.frames]
+                           or [str(k) for k in range(times.size)])
+
+    @property
+    def n_frames(self) -> int:
+        return self.times.size
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return float(self.times[-1] - self.times[0]) if self.times.size else 0.0
+
+
+def check_times(times: np.ndarray) -> None:
+    """Raise :class:`InvalidInputError` unless ``times`` is finite and strictly increasing."""
+    if not np.all(np.isfinite(times)):
+        raise InvalidInputError("times contain NaN or inf")
+    steps = np.diff(times)
+    if np.any(steps <= 0):
+        k = int(np.flatnonzero(steps <= 0)[0])
+        raise InvalidInputError(f"times must increase strictly, but frame {k + 1} is at "
+                                f"{times[k + 1]:.6g} s after frame {k} at {times[k]:.6g} s")
+
+
+@dataclasses.dataclass(frozen=True)
+class MappedCurves:
+    """Curves mapped onto a model's expressions (see :func:`map_curves_to_model`).
+
+    Attributes
+    ----------
+    weights : (T, n_ex) float64
+        Weights in the model's expression order; zero where no column drives one.
+    times : (T,) float64
+        Seconds.
+    expression_names : list of str
+        The model's expression names.
+    unmapped : list of str
+        Curve columns that matched no model expression (reported, not used).
+    missing : list of str
+        Model expressions that no column drives (kept at zero).
+    mapping : NameMap
+        The full name matching.
+    """
+
+    weights: np.ndarray
+    times: np.ndarray
+    expression_names: list[str]
+    unmapped: list[str]
+    missing: list[str]
+    mapping: NameMap
+
+
+def map_curves_to_model(curves: ExpressionCurves, model: FaceModel) -> MappedCurves:
+    """Map curve columns onto ``model``'s expressions by name (any spelling).
+
+    ARKit camelCase, Live Link PascalCase and ICT ``_L``/``_R`` names are matched with
+    :func:`facefit.animation.names.name_map`. Columns that match nothing are logged as a
+    warning and returned in :attr:`MappedCurves.unmapped`.
+
+    Raises
+    ------
+    InvalidInputError
+        When not a single column matches a model expression.
+    """
+    mapping = name_map(curves.names, model.expression_names)
+    where = f"{curves.source}: " if curves.source else ""
+    if curves.names and not mapping.pairs:
+        raise InvalidInputError(
+            f"{where}none of the {len(curves.names)} curve columns ({_preview(curves.names)}) "
+            f"matches an expression of model {model.name!r} ({_preview(model.expression_names)})"
+        )
+    if mapping.unmapped:
+        log.warning("%s%d curve column(s) match no expression of %s and are ignored: %s",
+                    where, len(mapping.unmapped), model.name, ", ".join(mapping.unmapped))
+    if mapping.missing:
+        log.info("%d model expression(s) have no curve and stay at 0: %s",
+                 len(mapping.missing), ", ".join(mapping.missing))
+    return MappedCurves(mapping.apply(curves.weights), curves.times.copy(),
+                        list(model.expression_names), mapping.unmapped, mapping.missing,
+                        mapping)
+
+
+def _preview(names, n: int = 6) -> str:
+    names = list(names)
+    return ", ".join(names[:n]) + (", ..." if len(names) > n else "")
+
+
+# --------------------------------------------------------------------------- reading
+def read_curves(path: str | PathLike, *, fps: float = 30.0) -> ExpressionCurves:
+    """Read a facefit ``coefficients.csv`` or a Live Link Face CSV.
+
+    Parameters
+    ----------
+    path
+        The CSV file.
+    fps : float, keyword-only
+        Frames per second: the rate of facefit rows without a ``time`` column, and the
+        timecode frame rate of a Live Link file.
+
+    Raises
+    ------
+    FileFormatError
+        Unknown layout, missing columns, empty file, a cell that is not a finite number, a
+        malformed timecode or times that do not increase; the message names the file, row
+        and column.
+    """
+    path = Path(path)
+    if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
+        raise InvalidInputError(f"fps must be a positive number, got {fps!r}")
+    header, rows, lines = _read_table(path)
+    if "Timecode" in header and "BlendShapeCount" in header:
+        return _live_link(path, header, rows, lines, float(fps))
+    if header[0].strip().lower() == "frame":
+        return _facefit(path, header, rows, lines, float(fps))
+    raise FileFormatError(
+        path, "expected a facefit coefficients.csv (first column 'frame') or a Live Link Face "
+              f"CSV (columns 'Timecode', 'BlendShapeCount'), found columns {_preview(header)}")
+
+
+def _read_table(path: Path) -> tuple[list[str], list[list[str]], list[int]]:
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            rows, lines = [], []
+            for row in reader:
+                if row and any(cell.strip() for cell in row):
+                    rows.append(row)
+                    lines.append(reader.line_num)
+    except FileNotFoundError:
+        raise FileFormatError(path, "no such file") from None
+    except IsADirectoryError:
+        raise FileFormatError(path, "expected a CSV file, found a folder") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise FileFormatError(path, f"not a readable UTF-8 CSV file ({exc})") from None
+    if not header or not any(h.strip() for h in header):
+        raise FileFormatError(path, "empty file: expected a header row and at least one data row")
+    header = [h.strip() for h in header]
+    # Some exporters end every line with a comma: an empty last column everywhere.
+    if header[-1] == "" and all(len(r) == len(header) and not r[-1].strip() for r in rows):
+        header = header[:-1]
+        rows = [r[:-1] for r in rows]
+    blank = [i for i, h in enumerate(header) if not h]
+    if blank:
+        raise FileFormatError(path, f"line 1: column {blank[0] + 1} has an empty name")
+    dupes = sorted({h for h in header if header.count(h) > 1})
+    if dupes:
+        raise FileFormatError(path, f"line 1: duplicate column name(s) {dupes}")
+    if not rows:
+        raise FileFormatError(path, "no data rows: expected at least one row after the header")
+    for k, (row, line) in enumerate(zip(rows, lines, strict=True)):
+        if len(row) != len(header):
+            raise FileFormatError(path, f"row {k + 1} (line {line}): expected {len(header)} "
+                                        f"fields like the header, found {len(row)}")
+    return header, rows, lines
+
+
+def _numbers(path: Path, header: list[str], rows: list[list[str]], lines: list[int],
+             columns: list[str]) -> np.ndarray:
+    """The named columns as a ``(T, len(columns))`` float64 array of finite values."""
+    index = [header.index(c) for c in columns]
+    cells = np.array(rows, dtype=object)[:, index] if index else np.zeros((len(rows), 0), object)
+    try:
+        values = cells.astype(np.float64)
+    except (TypeError, ValueError):
+        values = None
+    if values is not None:
+        bad = ~np.isfinite(values)
+    else:
+        # Only on the error path: find the first cell that is not a number.
+        def is_number(cell: str) -> bool:
+            try:
+                float(cell)
+            except ValueError:
+                return False
+            return True
+
+        bad = ~np.vectorize(is_number, otypes=[bool])(cells)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        kind = "a finite number" if values is not None else "a number"
+        raise FileFormatError(path, f"row {r + 1} (line {lines[r]}), column {columns[c]!r}: "
+                                    f"expected {kind}, found {rows[r][index[c]]!r}")
+    return values
+
+
+def _check_increasing(path: Path, times: np.ndarray, lines: list[int], column: str) -> None:
+    steps = np.diff(times)
+    if np.any(steps <= 0):
+        k = int(np.flatnonzero(steps <= 0)[0]) + 1
+        raise FileFormatError(
+            path, f"row {k + 1} (line {lines[k]}), column {column!r}: time must increase, "
+                  f"but {times[k]:.6g} s follows {times[k - 1]:.6g} s")
+
+
+def _facefit(path: Path, header: list[str], rows: list[list[str]], lines: list[int],
+             fps: float) -> ExpressionCurves:
+    missing = [c for c in FACEFIT_POSE_NAMES if c not in header]
+    if missing:
+        raise FileFormatError(path, f"line 1: missing column(s) {missing}; a facefit "
+                                    f"coefficients.csv has frame,{','.join(FACEFIT_POSE_NAMES)},"
+                                    "<expression names>")
+    reserved = {header[0], "time", *FACEFIT_POSE_NAMES}
+    names = [h for h in header if h not in reserved]
+    if not names:
+        raise FileFormatError(path, "line 1: no expression columns after the pose columns")
+    weights = _numbers(path, header, rows, lines, names)
+    pose = _numbers(path, header, rows, lines, list(FACEFIT_POSE_NAMES))
+    if "time" in header:
+        times = _numbers(path, header, rows, lines, ["time"])[:, 0]
+        _check_increasing(path, times, lines, "time")
+    else:
+        times = np.arange(len(rows)) / fps
+    frames = [row[0] for row in rows]
+    return ExpressionCurves(times, names, weights, list(FACEFIT_POSE_NAMES), pose, frames,
+                            str(path), "facefit")
+
+
+def _live_link(path: Path, header: list[str], rows: list[list[str]], lines: list[int],
+               fps: float) -> ExpressionCurves:
+    missing = [c for c in LIVE_LINK_NAMES if c not in header]
+    if missing:
+        raise FileFormatError(path, f"line 1: missing Live Link Face blendshape column(s) "
+                                    f"{_preview(missing, 8)} ({len(missing)} of 52)")
+    pose_names = [c for c in LIVE_LINK_POSE_NAMES if c in header]
+    reserved = {"Timecode", "BlendShapeCount", *pose_names}
+    # Extra columns are kept as curves so that map_curves_to_model reports them.
+    names = [h for h in header if h not in reserved]
+    weights = _numbers(path, header, rows, lines, names)
+    pose = _numbers(path, header, rows, lines, pose_names)
+    _numbers(path, header, rows, lines, ["BlendShapeCount"])
+    column = header.index("Timecode")
+    frames = [row[column].strip() for row in rows]
+    times = np.empty(len(rows))
+    frame_limit = math.ceil(fps)
+    for k, code in enumerate(frames):
+        match = _TIMECODE.match(code)
+        if match is None:
+            raise FileFormatError(path, f"row {k + 1} (line {lines[k]}), column 'Timecode': "
+                                        f"expected HH:MM:SS:FF.fff, found {code!r}")
+        hours, minutes, seconds, frame = (int(g) for g in match.groups()[:4])
+        if minutes > 59 or seconds > 59 or frame >= frame_limit:
+            raise FileFormatError(
+                path, f"row {k + 1} (line {lines[k]}), column 'Timecode': {code!r} is not a "
+                      f"valid timecode at {fps:g} fps (frame must be < {frame_limit}; pass the "
+                      "recording's frame rate as fps)")
+        subframe = float(match.group(5) or 0.0)
+        times[k] = hours * 3600 + minutes * 60 + seconds + (frame + subframe) / fps
+    _check_increasing(path, times, lines, "Timecode")
+    return ExpressionCurves(times - times[0], names, weights, pose_names, pose, frames,
+                            str(path), "live_link")

@@ -1,0 +1,330 @@
+"""glTF 2.0 export: the model's neutral with one morph target per expression, animated.
+
+The file holds one mesh (one triangle primitive) whose base shape is
+``model.instance(identity)`` — for a personalised model the personalised mean at the fitted
+identity — and whose morph target ``j`` is expression ``j``'s per-vertex offset. One
+animation drives the node's morph ``weights`` with a LINEAR sampler.
+
+Conventions, chosen so that Blender's importer and three.js's ``GLTFLoader`` read it as
+intended:
+
+- **Units: metres** (the glTF convention). facefit works in millimetres, so every position
+  and offset is divided by 1000. Axes need no change: facefit's +Y up, face looking +Z,
+  +X the subject's left is glTF's +Y up, front facing +Z.
+- Target names are in ``mesh.extras.targetNames`` and ``primitive.extras.targetNames``
+  (both loaders look there); no target is called ``Basis`` (Blender's name for the base
+  shape key), an expression of that name is renamed ``Basis_expression``.
+- Per-vertex normals on the base mesh only; targets carry ``POSITION`` offsets alone, in
+  plain (non-sparse) accessors with the ``min``/``max`` the spec requires.
+- ``mesh.weights`` (the rest pose) are all zero.
+
+Morph targets are linear. For a model whose expression part is linear at a fixed identity
+(linear and multilinear models) they reproduce ``model.instance(identity, ψ)`` exactly; for
+any other model they are its expression Jacobian at the neutral expression. The animated
+weight of target ``j`` is ``ψ_j − ψ₀_j`` where ``ψ₀ = model.expression_vector(None)`` is the
+neutral expression (zero for blendshape models such as ICT or ARKit rigs, so there the glTF
+weights are exactly the curves' weights).
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import dataclasses
+import json
+import logging
+import urllib.parse
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import pygltflib as gl
+
+from facefit._atomic import atomic_path
+from facefit.animation.curves import check_times
+from facefit.errors import InvalidInputError
+from facefit.models.base import FaceModel
+
+log = logging.getLogger(__name__)
+
+MM_TO_M = 1e-3
+_RESERVED_NAMES = {"basis"}
+
+
+@dataclasses.dataclass(frozen=True)
+class GltfResult:
+    """What :func:`write_gltf` wrote.
+
+    Attributes
+    ----------
+    path : Path
+        The ``.glb`` or ``.gltf`` file.
+    files : list of Path
+        Every file written (the ``.gltf`` and its ``.bin`` for a separate buffer).
+    n_vertices, n_faces : int
+    target_names : list of str
+        Morph target names, in target order.
+    dropped_targets : list of str
+        Expressions left out because their offsets are all zero (``drop_zero_targets``).
+    renamed_targets : dict of str to str
+        Expressions whose name could not be used as is (``Basis``).
+    n_frames : int
+    duration : float
+        Seconds from the first to the last keyframe.
+    size_bytes : int
+        Total size of the written files.
+    """
+
+    path: Path
+    files: list[Path]
+    n_vertices: int
+    n_faces: int
+    target_names: list[str]
+    dropped_targets: list[str]
+    renamed_targets: dict[str, str]
+    n_frames: int
+    duration: float
+    size_bytes: int
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(N, 3)``; ``+Z`` where a vertex has no area."""
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = v[faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = np.zeros_like(v)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], face_normals)
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-12 * max(1.0, float(np.abs(v).max()) ** 2)
+    normals[ok] /= length[ok, None]
+    normals[~ok] = (0.0, 0.0, 1.0)
+    return normals
+
+
+def target_deltas(model: FaceModel, identity=None) -> np.ndarray:
+    """Per-expression vertex offsets ``(n_ex, N, 3)`` in mm at ``identity``."""
+    jac = np.asarray(model.expression_jacobian(model.identity_vector(identity), None))
+    return np.ascontiguousarray(np.moveaxis(jac, 2, 0))
+
+
+def _target_names(names: list[str]) -> tuple[list[str], dict[str, str]]:
+    renamed = {}
+    out = []
+    taken = set(names)
+    for name in names:
+        new = name
+        if name.strip().lower() in _RESERVED_NAMES or not name.strip():
+            new = f"{name.strip() or 'target'}_expression"
+            while new in taken:
+                new += "_"
+            taken.add(new)
+            renamed[name] = new
+        out.append(new)
+    if len(set(out)) != len(out):
+        dupes = sorted({n for n in out if out.count(n) > 1})
+        raise InvalidInputError(f"expression names must be unique for glTF targets: {dupes}")
+    return out, renamed
+
+
+class _Packer:
+    """Collects arrays into one binary buffer, one 4-byte aligned buffer view each."""
+
+    def __init__(self, gltf: gl.GLTF2):
+        self.gltf = gltf
+        self.chunks: list[bytes] = []
+        self.offset = 0
+
+    def add(self, array: np.ndarray, *, kind: str, component: int, target: int | None = None,
+            min_max: bool = False) -> int:
+        data = np.ascontiguousarray(array).tobytes()
+        view = gl.BufferView(buffer=0, byteOffset=self.offset, byteLength=len(data),
+                             target=target)
+        self.gltf.bufferViews.append(view)
+        pad = -len(data) % 4
+        self.chunks.append(data + b"\0" * pad)
+        self.offset += len(data) + pad
+        count = array.shape[0]
+        accessor = gl.Accessor(bufferView=len(self.gltf.bufferViews) - 1, byteOffset=0,
+                               componentType=component, count=int(count), type=kind)
+        if min_max:
+            flat = array.reshape(count, -1)
+            accessor.min = flat.min(axis=0).astype(np.float64).tolist()
+            accessor.max = flat.max(axis=0).astype(np.float64).tolist()
+        self.gltf.accessors.append(accessor)
+        return len(self.gltf.accessors) - 1
+
+    def blob(self) -> bytes:
+        return b"".join(self.chunks)
+
+
+def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, identity=None,
+               drop_zero_targets: bool = False,
+               name: str | None = None) -> tuple[gl.GLTF2, bytes, dict]:
+    """The glTF document and its binary buffer (see :func:`write_gltf` for the arguments).
+
+    Returns
+    -------
+    gltf : pygltflib.GLTF2
+        With one buffer of ``len(blob)`` bytes and no ``uri`` yet.
+    blob : bytes
+    info : dict
+        ``target_names``, ``dropped_targets``, ``renamed_targets``.
+    """
+    weights = np.asarray(weights, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    if weights.ndim != 2 or weights.shape != (times.size, model.n_expression):
+        raise InvalidInputError(f"weights must have shape (T, n_ex) = ({times.size}, "
+                                f"{model.n_expression}), got {weights.shape}")
+    if times.size == 0:
+        raise InvalidInputError("an animation needs at least one frame")
+    if not np.all(np.isfinite(weights)):
+        raise InvalidInputError("weights contain NaN or inf")
+    check_times(times)
+    if times[0] < 0:
+        raise InvalidInputError(f"animation times must be >= 0 s, the first is {times[0]:.6g}")
+    times32 = times.astype(np.float32)
+    if np.any(np.diff(times32) <= 0):
+        raise InvalidInputError("times are too close together to stay increasing in float32")
+    if model.n_expression == 0:
+        raise InvalidInputError(f"model {model.name!r} has no expressions to animate")
+
+    base = (model.instance(identity) * MM_TO_M).astype(np.float32)
+    deltas = (target_deltas(model, identity) * MM_TO_M).astype(np.float32)
+    names, renamed = _target_names(list(model.expression_names))
+    for old, new in renamed.items():
+        log.warning("expression %r is written as glTF target %r (reserved name)", old, new)
+    keep = np.ones(len(names), dtype=bool)
+    if drop_zero_targets:
+        keep = deltas.reshape(len(names), -1).any(axis=1)
+    dropped = [n for n, k in zip(model.expression_names, keep, strict=True) if not k]
+    if dropped:
+        log.warning("dropped %d morph target(s) whose offsets are all zero: %s",
+                    len(dropped), ", ".join(dropped))
+    if not keep.any():
+        raise InvalidInputError("every morph target is zero; nothing to animate")
+    names = [n for n, k in zip(names, keep, strict=True) if k]
+    deltas = deltas[keep]
+    # Targets are offsets from the neutral expression ψ₀ (zero for blendshape models), so
+    # the glTF weight that reproduces instance(θ, ψ) is ψ − ψ₀.
+    anim = (weights - model.expression_vector(None))[:, keep].astype(np.float32)
+
+    gltf = gl.GLTF2()
+    gltf.asset = gl.Asset(version="2.0", generator="facefit")
+    packer = _Packer(gltf)
+    index_type = np.uint16 if model.n_vertices < 65535 else np.uint32
+    indices = model.faces.astype(index_type).reshape(-1)
+    i_index = packer.add(indices, kind=gl.SCALAR,
+                         component=gl.UNSIGNED_SHORT if index_type is np.uint16
+                         else gl.UNSIGNED_INT, target=gl.ELEMENT_ARRAY_BUFFER)
+    i_pos = packer.add(base, kind=gl.VEC3, component=gl.FLOAT, target=gl.ARRAY_BUFFER,
+                       min_max=True)
+    normals = vertex_normals(base, model.faces).astype(np.float32)
+    i_normal = packer.add(normals, kind=gl.VEC3, component=gl.FLOAT, target=gl.ARRAY_BUFFER)
+    targets = [{"POSITION": packer.add(d, kind=gl.VEC3, component=gl.FLOAT,
+                                       target=gl.ARRAY_BUFFER, min_max=True)}
+               for d in deltas]
+    i_time = packer.add(times32, kind=gl.SCALAR, component=gl.FLOAT, min_max=True)
+    i_weight = packer.add(anim.reshape(-1), kind=gl.SCALAR, component=gl.FLOAT)
+
+    extras = {"targetNames": names}
+    primitive = gl.Primitive(attributes=gl.Attributes(POSITION=i_pos, NORMAL=i_normal),
+                             indices=i_index, mode=gl.TRIANGLES, targets=targets,
+                             extras=dict(extras))
+    label = name or model.name
+    gltf.meshes.append(gl.Mesh(name=label, primitives=[primitive], weights=[0.0] * len(names),
+                               extras=dict(extras)))
+    gltf.nodes.append(gl.Node(name=label, mesh=0, extras={
+        "units": "metres (facefit millimetres / 1000)",
+        "expression_names": list(model.expression_names)}))
+    gltf.scenes.append(gl.Scene(nodes=[0]))
+    gltf.scene = 0
+    gltf.animations.append(gl.Animation(
+        name="expressions",
+        samplers=[gl.AnimationSampler(input=i_time, output=i_weight, interpolation="LINEAR")],
+        channels=[gl.AnimationChannel(sampler=0, target=gl.AnimationChannelTarget(
+            node=0, path="weights"))],
+    ))
+    blob = packer.blob()
+    gltf.buffers.append(gl.Buffer(byteLength=len(blob)))
+    return gltf, blob, {"target_names": names, "dropped_targets": dropped,
+                        "renamed_targets": renamed}
+
+
+def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
+               path: str | PathLike, *, identity=None, drop_zero_targets: bool = False,
+               embed_buffer: bool = False, name: str | None = None) -> GltfResult:
+    """Write an animated morph-target glTF 2.0 file of ``model``.
+
+    Parameters
+    ----------
+    model : FaceModel
+        Its neutral ``model.instance(identity)`` is the base mesh; each expression becomes a
+        morph target.
+    weights : (T, n_ex) array_like
+        Morph weights per keyframe, in ``model.expression_names`` order (see
+        :func:`facefit.animation.curves.map_curves_to_model` for CSV curves).
+    times : (T,) array_like
+        Keyframe times in seconds, ``>= 0`` and strictly increasing.
+    path : str or PathLike
+        ``.glb`` (one binary file) or ``.gltf`` (JSON with a ``<stem>.bin`` beside it, or
+        the buffer embedded as a data URI with ``embed_buffer=True``).
+    identity : (n_id,) array_like, optional, keyword-only
+        Identity of the base mesh; defaults to the model's own (the fitted one of a
+        personalised model).
+    drop_zero_targets : bool, keyword-only
+        Leave out expressions whose offsets are all zero (listed in the result and logged).
+    embed_buffer : bool, keyword-only
+        For ``.gltf``: embed the buffer instead of writing a ``.bin``.
+    name : str, optional, keyword-only
+        Mesh and node name; defaults to the model's name.
+
+    Returns
+    -------
+    GltfResult
+
+    Notes
+    -----
+    Positions and offsets are in **metres** (mm / 1000). Files are written atomically: on
+    any error nothing is left at ``path``.
+    """
+    path = Path(path)
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    suffix = path.suffix.lower()
+    if suffix not in (".glb", ".gltf"):
+        raise InvalidInputError(f"glTF output must end in .glb or .gltf, got {path.name!r}")
+    gltf, blob, info = build_gltf(model, weights, times, identity=identity,
+                                  drop_zero_targets=drop_zero_targets, name=name)
+    files = [path]
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(atomic_path(path))
+        if suffix == ".glb":
+            gltf.set_binary_blob(blob)
+            tmp.write_bytes(b"".join(gltf.save_to_bytes()))
+        else:
+            if embed_buffer:
+                gltf.buffers[0].uri = ("data:application/octet-stream;base64,"
+                                       + base64.b64encode(blob).decode("ascii"))
+            else:
+                bin_path = path.with_suffix(".bin")
+                files.append(bin_path)
+                stack.enter_context(atomic_path(bin_path)).write_bytes(blob)
+                gltf.buffers[0].uri = urllib.parse.quote(bin_path.name)
+            tmp.write_text(gltf.gltf_to_json(), encoding="utf-8")
+    size = sum(f.stat().st_size for f in files)
+    result = GltfResult(path, files, model.n_vertices, len(model.faces), info["target_names"],
+                        info["dropped_targets"], info["renamed_targets"], times.size,
+                        float(times[-1] - times[0]), size)
+    log.debug("wrote %s: %d vertices, %d morph targets, %d keyframes (%.2f s), %.1f MB",
+             path, result.n_vertices, len(result.target_names), result.n_frames,
+             result.duration, size / 1e6)
+    return result
+
+
+def read_gltf_json(path: str | PathLike) -> dict:
+    """The JSON part of a ``.gltf`` or ``.glb`` file (for inspection and tests)."""
+    data = Path(path).read_bytes()
+    if data[:4] == b"glTF":
+        length = int.from_bytes(data[12:16], "little")
+        return json.loads(data[20:20 + length])
+    return json.loads(data)

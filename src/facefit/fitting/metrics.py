@@ -1,0 +1,57 @@
+"""Distances between a fitted mesh and a scan, in millimetres."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.scan import Scan
+
+
+def distance_summary(distances: np.ndarray) -> dict[str, float]:
+    """RMS, median, 95th percentile and count of a distance sample ``(M,)`` (mm)."""
+    d = np.asarray(distances, dtype=np.float64)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return {"rms": float("nan"), "median": float("nan"), "p95": float("nan"), "count": 0}
+    return {"rms": float(np.sqrt(np.mean(d**2))), "median": float(np.median(d)),
+            "p95": float(np.percentile(d, 95)), "count": int(d.size)}
+
+
+def points_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Distance ``(M,)`` from each point ``(M, 3)`` to the triangle mesh ``(vertices, faces)``."""
+    return ClosestPoints(vertices, faces).query(points).distance
+
+
+def surface_distance_stats(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.ndarray,
+                           fit_mask: np.ndarray, *, scan_index: ClosestPoints | None = None
+                           ) -> dict[str, dict[str, float]]:
+    """Both directed distances between a fit and its scan, in the scan frame (mm).
+
+    Parameters
+    ----------
+    scan : Scan
+        The scan (mm).
+    fit_vertices : (N, 3)
+        The fitted mesh in the scan frame (mm).
+    fit_faces : (F, 3)
+    fit_mask : (N,) bool
+        Fit vertices that can be compared (not in masked regions).
+    scan_index : ClosestPoints, optional
+        The scan's index, when the caller has one already.
+
+    Returns
+    -------
+    dict
+        ``"scan_to_fit"``: from scan vertices whose closest fit point is not on the fit's
+        border (scan parts the model does not cover, hair or shoulders, are left out);
+        ``"fit_to_scan"``: from unmasked fit vertices whose closest scan point is not on a
+        scan border or hole.
+    """
+    fit_index = ClosestPoints(fit_vertices, fit_faces)
+    to_fit = fit_index.query(scan.vertices)
+    scan_side = to_fit.distance[~to_fit.on_boundary]
+    scan_index = scan_index or ClosestPoints.from_scan(scan)
+    to_scan = scan_index.query(fit_vertices[fit_mask])
+    fit_side = to_scan.distance[~to_scan.on_boundary]
+    return {"scan_to_fit": distance_summary(scan_side), "fit_to_scan": distance_summary(fit_side)}

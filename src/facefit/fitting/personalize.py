@@ -1,0 +1,503 @@
+"""Personalisation: the paper's two-pass fit of one person over K scans.
+
+``personalize(model, scans)`` finds one identity ``θ``, one expression ``ψ_k`` and one
+similarity pose per scan, and per-vertex offsets ``U*`` shared by all scans, minimising
+
+    E = λ Σ_k E_d(M_k) + γ Σ_k E_r(M_k) + priors,   M_k = M(θ, ψ_k) + U*
+
+in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``; (2) jointly over
+``θ, ψ_1..ψ_K``, ``U*`` and the poses, optionally on a subdivided model so ``U*`` can hold
+detail finer than the model mesh. Each outer iteration refreshes the correspondences and the
+IRLS weights, takes the exact shape step of :mod:`facefit.fitting.solver` with the poses
+fixed, then an exact similarity step (weighted Umeyama) per scan with the shape fixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Sequence
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+
+from facefit._threads import single_threaded_blas
+from facefit.errors import FittingError, InvalidInputError
+from facefit.fitting.correspondences import Correspondences, find_correspondences
+from facefit.fitting.energies import charbonnier_weights, detail_operator
+from facefit.fitting.metrics import surface_distance_stats
+from facefit.fitting.solver import (
+    CoefficientBounds,
+    Jacobians,
+    ScanTerms,
+    alternate_coefficients_and_offsets,
+    coefficient_hessian,
+    solve_coefficients,
+)
+from facefit.geometry.alignment import align_automatically, align_from_landmarks, read_landmarks
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.scan import Scan, load_scan, vertex_normals
+from facefit.geometry.transforms import Similarity, umeyama
+from facefit.models.base import FaceModel
+
+log = logging.getLogger(__name__)
+
+#: Model regions that never get data correspondences by default: a scan shows eyeballs,
+#: teeth or nothing where a model has cavities, so matching them only drags the fit.
+DEFAULT_EXCLUDED_REGIONS = ("eye_cavities", "mouth_interior", "teeth", "eyelashes")
+
+ProgressCallback = Callable[[str, int, int], None]
+
+#: The dense Hessian in (θ, ψ) is the costliest piece of an outer iteration and changes
+#: little from one to the next; it is rebuilt on the first two iterations of a pass and then
+#: every third (the steps always use the exact current gradient, see ``solve_coefficients``).
+HESSIAN_REFRESH = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class PersonalizeOptions:
+    """Options of :func:`personalize`; every default works on the bench data untuned.
+
+    Attributes
+    ----------
+    pass1_iterations, pass2_iterations : int
+        Outer iterations (correspondences + IRLS refresh) of each pass.
+    subdivide : int
+        Midpoint-subdivision levels applied to the model before pass 2, so ``U*`` can hold
+        detail finer than the model mesh. The personalised model has the finer mesh.
+    data_weight : float
+        λ, per mm² of squared distance and per model vertex.
+    regularizer_weight : float
+        γ, the weight of the Charbonnier Laplacian detail term.
+    charbonnier_epsilon : float
+        ε of ``Φ(x) = sqrt(‖x‖² + ε²)`` in mm of detail deviation: below it the penalty is
+        quadratic (smooth), above it grows linearly (creases and wrinkles stay sharp).
+    identity_prior_weight, expression_prior_weight : float
+        Weights of ``Σ (θ_i/σ_i)²`` and of ``Σ ψ_j²`` (plus ``(ψ_j/σ_j)²`` where the model
+        gives a σ for expressions).
+    offset_weight : float
+        μ, the weight of ``‖U*‖²``: keeps ``U*`` at zero where no scan asks for it.
+    landmark_weight : float
+        Weight of each landmark pair, relative to one model vertex's data term, at the start
+        of pass 1; it decays to zero by the end of pass 1 (landmarks guide, geometry decides).
+    max_distance : tuple of float
+        Correspondence distance threshold (mm) at the first and the last iteration of each
+        pass, interpolated geometrically; pairs farther apart are outliers (hair,
+        shoulders, other objects).
+    median_factor : float
+        The threshold never falls below this multiple of the median distance, so a poor
+        start does not reject every pair.
+    max_angle_deg : float
+        Pairs whose normals disagree by more are dropped.
+    exclude_regions : tuple of str
+        Model regions without data correspondences.
+    """
+
+    pass1_iterations: int = 12
+    pass2_iterations: int = 8
+    subdivide: int = 1
+    data_weight: float = 1.0
+    regularizer_weight: float = 0.5
+    charbonnier_epsilon: float = 0.05
+    identity_prior_weight: float = 1.0
+    expression_prior_weight: float = 1.0
+    offset_weight: float = 1e-3
+    landmark_weight: float = 20.0
+    max_distance: tuple[float, float] = (30.0, 8.0)
+    median_factor: float = 3.0
+    max_angle_deg: float = 60.0
+    exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
+
+    @classmethod
+    def from_kwargs(cls, **options) -> PersonalizeOptions:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(options) - names)
+        if unknown:
+            raise InvalidInputError(f"unknown option(s) {unknown}; valid options: "
+                                    f"{sorted(names)}")
+        return cls(**options)
+
+
+@dataclasses.dataclass
+class ScanFit:
+    """The fits of one scan.
+
+    Attributes
+    ----------
+    name : str
+        Scan name (file stem).
+    scan : Scan
+        The scan (vertices in mm, in its own frame).
+    pose : Similarity
+        Maps the model frame into the scan frame (mm).
+    expression : (n_ex,)
+        ``ψ_k`` of pass 2.
+    generic_vertices : (N, 3)
+        Pass-1 fit ``M(θ₁, ψ_k¹)``, model frame, on the input model's mesh.
+    personalized_vertices : (N', 3)
+        Pass-2 fit ``M(θ, ψ_k) + U*``, model frame, on the (possibly subdivided) mesh.
+    metrics : dict
+        ``{"generic": {...}, "personalized": {...}}`` distance statistics (mm).
+    """
+
+    name: str
+    scan: Scan
+    pose: Similarity
+    expression: np.ndarray
+    generic_pose: Similarity
+    generic_expression: np.ndarray
+    generic_vertices: np.ndarray
+    personalized_vertices: np.ndarray
+    metrics: dict = dataclasses.field(default_factory=dict)
+
+    def to_scan_units(self, vertices: np.ndarray, pose: Similarity | None = None) -> np.ndarray:
+        """Model-frame vertices ``(N, 3)`` in this scan's own frame and file units."""
+        return (pose or self.pose).apply(vertices) / self.scan.to_mm
+
+
+@dataclasses.dataclass
+class PersonalizationResult:
+    """What :func:`personalize` returns.
+
+    Attributes
+    ----------
+    model : FaceModel
+        The personalised model: mean ``S + U*``, same bases, identity ``θ`` stored as its
+        default identity. Save it with ``result.model.save(path)``.
+    identity_model : FaceModel
+        The pass-1 identity fit without ``U*`` (the generic model with ``θ₁`` as default).
+    identity : (n_id,)
+        ``θ`` of pass 2.
+    expressions : (K, n_ex)
+    poses : list of Similarity
+        Model frame → scan frame, one per scan.
+    offsets : (N', 3)
+        ``U*`` (mm).
+    fits : list of ScanFit
+    timings : dict
+        Seconds per stage.
+    options : PersonalizeOptions
+    """
+
+    model: FaceModel
+    identity_model: FaceModel
+    identity: np.ndarray
+    expressions: np.ndarray
+    poses: list[Similarity]
+    offsets: np.ndarray
+    fits: list[ScanFit]
+    timings: dict
+    options: PersonalizeOptions
+    history: list[dict] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class _ScanState:
+    """Per-scan working state during the fit."""
+
+    name: str
+    scan: Scan
+    index: ClosestPoints
+    pose: Similarity
+    landmarks: np.ndarray | None        # (L, 3) scan frame mm
+    landmark_ids: np.ndarray | None     # (L,) model vertex ids
+    expression: np.ndarray
+    last: Correspondences | None = None
+
+
+def _as_scan(scan: Scan | str | PathLike, units: str) -> Scan:
+    return scan if isinstance(scan, Scan) else load_scan(scan, units=units)
+
+
+def _scan_name(scan: Scan, position: int) -> str:
+    return scan.path.stem if scan.path is not None else f"scan{position:02d}"
+
+
+def _landmark_pairs(model: FaceModel, scan: Scan, landmarks) -> tuple[np.ndarray, np.ndarray]:
+    """Scan landmarks ``(L, 3)`` in mm and their model vertex ids ``(L,)``."""
+    from facefit.geometry.alignment import landmark_rows
+
+    if isinstance(landmarks, (str, PathLike)):
+        points = read_landmarks(landmarks)
+    else:
+        points = np.asarray(landmarks, dtype=np.float64)
+    if "ibug68" not in model.landmarks:
+        raise InvalidInputError(f"landmarks were given but model {model.name!r} has no "
+                                f"'ibug68' landmark set")
+    rows = landmark_rows(len(points))
+    ids = model.landmarks["ibug68"][rows]
+    defined = ids >= 0
+    return points[defined] * scan.to_mm, ids[defined]
+
+
+def _candidates(model: FaceModel, excluded: Sequence[str]) -> np.ndarray:
+    mask = np.ones(model.n_vertices, dtype=bool)
+    for name in excluded:
+        if name in model.regions:
+            mask[model.regions[name]] = False
+    return mask
+
+
+def _combine_landmarks(corr: Correspondences, state: _ScanState, weight: float):
+    """Merge landmark pairs into the data targets: weights add, targets average."""
+    weights = corr.weights.copy()
+    targets = corr.targets.copy()
+    scan_targets = corr.scan_targets.copy()
+    if weight <= 0 or state.landmarks is None:
+        return weights, targets, scan_targets
+    ids = state.landmark_ids
+    model_frame = state.pose.inverse().apply(state.landmarks)
+    total = weights[ids] + weight
+    targets[ids] = (weights[ids, None] * targets[ids] + weight * model_frame) / total[:, None]
+    scan_targets[ids] = ((weights[ids, None] * scan_targets[ids] + weight * state.landmarks)
+                         / total[:, None])
+    weights[ids] = total
+    return weights, targets, scan_targets
+
+
+def _bounds(model: FaceModel, options: PersonalizeOptions) -> CoefficientBounds:
+    id_prior, ex_prior = model.identity_prior, model.expression_prior
+    id_precision = np.where(np.isfinite(id_prior.sigma),
+                            options.identity_prior_weight / id_prior.sigma**2, 0.0)
+    ex_precision = options.expression_prior_weight * (
+        1.0 + np.where(np.isfinite(ex_prior.sigma), 1.0 / ex_prior.sigma**2, 0.0)) * 1e-2
+    return CoefficientBounds(id_precision + 1e-9, ex_precision, id_prior.lower, id_prior.upper,
+                             ex_prior.lower, ex_prior.upper)
+
+
+def _geometric(start: float, stop: float, step: int, steps: int) -> float:
+    if steps <= 1:
+        return stop
+    return float(start * (stop / start) ** (step / (steps - 1)))
+
+
+class _Fitter:
+    """One pass of outer iterations over all scans (thin: holds the pass's fixed data)."""
+
+    def __init__(self, model: FaceModel, states: list[_ScanState], options: PersonalizeOptions,
+                 progress: ProgressCallback | None):
+        self.model = model
+        self.states = states
+        self.options = options
+        self.progress = progress
+        self.operator = detail_operator(model.mean, model.faces)
+        self.candidates = _candidates(model, options.exclude_regions)
+        self.bounds = _bounds(model, options)
+        self.history: list[dict] = []
+        self._constant_jacobians: Jacobians | None = None
+
+    def jacobians(self, identity, expression) -> Jacobians:
+        """Jacobians at the given coefficients; computed once when the model is linear."""
+        if self._constant_jacobians is not None:
+            return self._constant_jacobians
+        result = Jacobians(self.model.identity_jacobian(identity, expression),
+                           self.model.expression_jacobian(identity, expression),
+                           self.operator)
+        if self.model.kind == "linear":
+            self._constant_jacobians = result
+        return result
+
+    def instance(self, identity, expression, offsets):
+        m = self.model.instance(identity, expression)
+        return m if offsets is None else m + offsets
+
+    def run(self, identity: np.ndarray, offsets: np.ndarray | None, *, iterations: int,
+            with_offsets: bool, landmark_schedule: Callable[[int], float], label: str):
+        o = self.options
+        epsilon = o.charbonnier_epsilon
+        for it in range(iterations):
+            max_distance = _geometric(*o.max_distance, it, iterations)
+            lm_weight = landmark_schedule(it)
+            terms = []
+            scan_targets = []
+            for state in self.states:
+                m = self.instance(identity, state.expression, offsets)
+                normals = vertex_normals(m, self.model.faces)
+                corr = find_correspondences(
+                    m, normals, state.pose, state.index, candidates=self.candidates,
+                    max_distance=max_distance, median_factor=o.median_factor,
+                    max_angle_deg=o.max_angle_deg, unsigned_normals=state.scan.is_point_cloud)
+                state.last = corr
+                if corr.n_accepted < 0.02 * self.candidates.sum() + 10:
+                    raise FittingError(
+                        f"{state.name}: only {corr.n_accepted} model vertices found the scan "
+                        f"within {corr.threshold:.1f} mm; the scan does not look like a face "
+                        f"that overlaps the model (check its units and pose)")
+                weights, targets, s_targets = _combine_landmarks(corr, state, lm_weight)
+                scan_targets.append((weights, s_targets))
+                residual = self.operator @ (m - self.model.mean)
+                jac = self.jacobians(identity, state.expression)
+                base = m - (offsets if offsets is not None else 0.0)
+                offset = base - jac.identity @ identity - jac.expression @ state.expression
+                terms.append(ScanTerms(
+                    offset=offset, jacobians=jac, targets=targets, weights=o.data_weight * weights,
+                    regularizer_weights=0.5 * o.regularizer_weight
+                    * charbonnier_weights(residual, epsilon)))
+            if it < 2 or it % HESSIAN_REFRESH == 0:
+                hessian = coefficient_hessian(terms, self.bounds)
+            current = np.stack([s.expression for s in self.states])
+            if with_offsets:
+                identity, expressions, offsets = alternate_coefficients_and_offsets(
+                    terms, self.operator, self.model.mean, self.bounds, offsets,
+                    offset_weight=o.offset_weight, hessian=hessian, identity=identity,
+                    expressions=current)
+            else:
+                identity, expressions = solve_coefficients(
+                    terms, self.operator, self.model.mean, self.bounds, offsets=offsets,
+                    hessian=hessian, identity=identity, expressions=current)
+            for state, psi, (weights, s_targets) in zip(self.states, expressions, scan_targets,
+                                                        strict=True):
+                state.expression = psi
+                m = self.instance(identity, psi, offsets)
+                ok = weights > 0
+                state.pose = umeyama(m[ok], s_targets[ok], weights[ok])
+            record = {
+                "pass": label, "iteration": it + 1, "threshold_mm": max_distance,
+                "median_distance_mm": [float(np.median(s.last.distance[s.last.weights > 0]))
+                                       for s in self.states],
+                "accepted": [s.last.n_accepted for s in self.states],
+            }
+            self.history.append(record)
+            log.debug("%s iteration %d: median %s mm", label, it + 1,
+                      ", ".join(f"{d:.3f}" for d in record["median_distance_mm"]))
+            if self.progress:
+                self.progress(label, it + 1, iterations)
+        return identity, offsets
+
+
+def _initial_pose(model: FaceModel, scan: Scan, name: str, landmarks, landmark_ids
+                  ) -> Similarity:
+    if landmarks is not None:
+        to_model = align_from_landmarks(landmarks, model.mean, _full_ibug(model, landmark_ids))
+        return to_model.inverse()
+    weights = np.zeros(model.n_vertices)
+    weights[model.regions.get("face", np.arange(model.n_vertices))] = 1.0
+    alignment = align_automatically(scan, model.mean, model.faces, model_weights=weights)
+    log.info("%s: automatic alignment (score %.2f)", name, alignment.score)
+    return alignment.transform.inverse()
+
+
+def _full_ibug(model: FaceModel, landmark_ids) -> np.ndarray:
+    return model.landmarks["ibug68"]
+
+
+@single_threaded_blas
+def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | PathLike],
+                landmarks: Sequence | None = None, *, units: str = "auto",
+                progress: ProgressCallback | None = None, **options) -> PersonalizationResult:
+    """Personalise ``model`` to K scans of one person (two-pass fit).
+
+    Parameters
+    ----------
+    model : FaceModel or str or path
+        The statistical model, or anything :func:`facefit.load_model` accepts.
+    scans : sequence of Scan or path
+        K ≥ 1 scans of one person in any expressions, poses and units.
+    landmarks : sequence, optional
+        Per scan: ``None``, a landmark file (``.txt``/``.npy``/``.pp``) or an ``(L, 3)``
+        array in that scan's frame and units (68 iBUG or the inner 51 rows). Scans without
+        landmarks are aligned automatically.
+    units : {"auto", "mm", "cm", "m"}
+        Units of scan files given as paths.
+    progress : callable, optional
+        ``progress(stage, done, total)`` after every outer iteration.
+    **options
+        Fields of :class:`PersonalizeOptions`.
+
+    Returns
+    -------
+    PersonalizationResult
+    """
+    from facefit.models import load_model
+
+    opts = PersonalizeOptions.from_kwargs(**options)
+    if not isinstance(model, FaceModel):
+        model = load_model(model)
+    scans = list(scans)
+    if not scans:
+        raise InvalidInputError("personalize needs at least one scan, got none")
+    if landmarks is not None and len(landmarks) != len(scans):
+        raise InvalidInputError(f"got {len(landmarks)} landmark entries for {len(scans)} scans; "
+                                f"give one per scan (None where a scan has none)")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    loaded = [_as_scan(s, units) for s in scans]
+    timings["load"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    states = []
+    for k, scan in enumerate(loaded):
+        name = _scan_name(scan, k)
+        lm = landmarks[k] if landmarks is not None else None
+        lm_points = lm_ids = None
+        if lm is not None:
+            lm_points, lm_ids = _landmark_pairs(model, scan, lm)
+        pose = _initial_pose(model, scan, name, None if lm is None
+                             else _scan_landmarks_for_alignment(model, scan, lm), lm_ids)
+        states.append(_ScanState(name, scan, ClosestPoints.from_scan(scan), pose, lm_points,
+                                 lm_ids, model.expression_vector()))
+    timings["align"] = time.perf_counter() - t0
+
+    # Pass 1: identity and expressions on the generic model.
+    t0 = time.perf_counter()
+    fitter = _Fitter(model, states, opts, progress)
+    n1 = opts.pass1_iterations
+
+    def landmark_schedule(it: int) -> float:
+        return opts.landmark_weight * max(0.0, 1.0 - it / max(n1 - 1, 1))
+
+    identity, _ = fitter.run(model.identity_vector(), None, iterations=n1, with_offsets=False,
+                             landmark_schedule=landmark_schedule, label="pass 1")
+    identity_1 = identity.copy()
+    generic = [(s.pose, s.expression.copy(), model.instance(identity, s.expression))
+               for s in states]
+    timings["pass1"] = time.perf_counter() - t0
+
+    # Pass 2: jointly with the shared offsets U*, on the (subdivided) model.
+    t0 = time.perf_counter()
+    fine = model.subdivided(opts.subdivide) if opts.subdivide else model
+    fitter2 = _Fitter(fine, states, opts, progress)
+    identity, offsets = fitter2.run(identity, np.zeros_like(fine.mean),
+                                    iterations=opts.pass2_iterations, with_offsets=True,
+                                    landmark_schedule=lambda it: 0.0, label="pass 2")
+    timings["pass2"] = time.perf_counter() - t0
+
+    personalized = fine.with_mean(fine.mean + offsets, identity=identity, metadata={
+        "name": f"{model.name}-personalized", "personalized_from": model.name,
+        "scans": [s.name for s in states]})
+    identity_model = model.with_mean(model.mean, identity=identity_1, metadata={
+        "name": f"{model.name}-identity", "identity_fit_of": model.name,
+        "scans": [s.name for s in states]})
+
+    t0 = time.perf_counter()
+    fits = []
+    for state, (g_pose, g_expr, g_vertices) in zip(states, generic, strict=True):
+        p_vertices = fine.instance(identity, state.expression) + offsets
+        fit = ScanFit(state.name, state.scan, state.pose, state.expression.copy(), g_pose,
+                      g_expr, g_vertices, p_vertices)
+        fit.metrics = {
+            "generic": surface_distance_stats(state.scan, g_pose.apply(g_vertices),
+                                              model.faces, fitter.candidates,
+                                              scan_index=state.index),
+            "personalized": surface_distance_stats(state.scan, state.pose.apply(p_vertices),
+                                                   fine.faces, fitter2.candidates,
+                                                   scan_index=state.index),
+        }
+        fits.append(fit)
+    timings["metrics"] = time.perf_counter() - t0
+    return PersonalizationResult(
+        model=personalized, identity_model=identity_model, identity=identity,
+        expressions=np.stack([s.expression for s in states]),
+        poses=[s.pose for s in states], offsets=offsets, fits=fits, timings=timings,
+        options=opts, history=fitter.history + fitter2.history)
+
+
+def _scan_landmarks_for_alignment(model: FaceModel, scan: Scan, landmarks) -> np.ndarray:
+    """Scan landmarks ``(L, 3)`` in mm, in file row order (68 or 51 rows)."""
+    if isinstance(landmarks, (str, PathLike, Path)):
+        points = read_landmarks(landmarks)
+    else:
+        points = np.asarray(landmarks, dtype=np.float64)
+    return points * scan.to_mm

@@ -1,0 +1,532 @@
+"""Exact Gauss–Newton / IRLS steps of the personalisation energy.
+
+One outer iteration fixes the correspondences (targets ``c_k``, weights ``w_k``) and the
+IRLS weights ``ω_k`` of every scan ``k`` and linearises the model around the current
+coefficients, ``m_k ≈ o_k + B_k a_k + u`` with ``a_k = (θ, ψ_k)`` and ``B_k = [J_θ | J_ψ]``
+(for a linear model ``o_k = S`` and ``B_k = [U | V]`` exactly). The energy
+
+    Σ_k Σ_i w_ki ‖m_ki − c_ki‖² + ω_ki ‖(L(m_k − S))_i‖²  +  priors  +  μ ‖u‖²
+
+is then quadratic and is minimised exactly:
+
+- pass 1 (:func:`solve_coefficients`): over ``a = (θ, ψ_1..ψ_K)`` with ``u`` fixed, a dense
+  ``P × P`` system, ``P = n_id + K n_ex``;
+- pass 2 (:func:`solve_coefficients_and_offsets`): jointly over ``a`` and the shared offsets
+  ``u = U*`` ``(N, 3)``, by the Schur complement. Because every data target is a point
+  (the paper's closest vertex or plane projection, held fixed for the iteration), the
+  ``u``-block ``A = Σ_k (W_k + Lᵀ Ω_k L) + μ I`` is the same ``N × N`` matrix for the three
+  coordinates: it is factored once (sparse Cholesky) and solved for the ``3P`` columns of
+  ``A⁻¹ H_ua`` at once.
+
+Box bounds on coefficients (blendshape weights in ``[0, 1]``) are handled exactly on the
+small dense (reduced) system with a bounded-variable least-squares active-set solver.
+Weights passed in already include λ and γ/2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+
+import numpy as np
+import scipy.linalg as la
+import scipy.sparse as sp
+
+from facefit.errors import FittingError
+
+log = logging.getLogger(__name__)
+
+
+class Jacobians:
+    """The model Jacobians of one instance and their Laplacian details.
+
+    Parameters
+    ----------
+    identity : (N, 3, n_id)
+        ``J_θ``.
+    expression : (N, 3, n_ex)
+        ``J_ψ``.
+    operator : (N, N) sparse
+        The detail operator ``L``; ``L J`` is computed here once.
+
+    For a linear model the Jacobians are constant: build one ``Jacobians`` per pass and
+    give the same object to every scan, so the solver can share the identity block.
+    """
+
+    def __init__(self, identity: np.ndarray, expression: np.ndarray, operator: sp.csr_matrix):
+        self.identity = identity
+        self.expression = expression
+        self.identity_detail = jacobian_detail(operator, identity)
+        self.expression_detail = jacobian_detail(operator, expression)
+
+    @functools.cached_property
+    def single(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """float32 copies ``(J_θ, L J_θ, J_ψ, L J_ψ)`` for the Gram products."""
+        return tuple(a.astype(np.float32) for a in (
+            self.identity, self.identity_detail, self.expression, self.expression_detail))
+
+
+@dataclasses.dataclass
+class ScanTerms:
+    """The linearised problem of one scan for one outer iteration.
+
+    Attributes
+    ----------
+    offset : (N, 3)
+        ``o_k``: the instance is ``o_k + J_θ θ + J_ψ ψ_k (+ u)`` to first order.
+    jacobians : Jacobians
+    targets : (N, 3)
+        Data targets ``c_k`` in the model frame (mm); ignored where ``weights`` is 0.
+    weights : (N,)
+        Data weights ``λ w_ki``.
+    regularizer_weights : (N,)
+        ``γ ω_ki / 2`` (IRLS weights of the Charbonnier regulariser).
+    """
+
+    offset: np.ndarray
+    jacobians: Jacobians
+    targets: np.ndarray
+    weights: np.ndarray
+    regularizer_weights: np.ndarray
+
+    @property
+    def identity_jacobian(self) -> np.ndarray:
+        return self.jacobians.identity
+
+    @property
+    def expression_jacobian(self) -> np.ndarray:
+        return self.jacobians.expression
+
+    @property
+    def identity_detail(self) -> np.ndarray:
+        return self.jacobians.identity_detail
+
+    @property
+    def expression_detail(self) -> np.ndarray:
+        return self.jacobians.expression_detail
+
+
+def jacobian_detail(operator: sp.csr_matrix, jacobian: np.ndarray) -> np.ndarray:
+    """``L J`` ``(N, 3, n)`` for a Jacobian ``(N, 3, n)``."""
+    n, _, k = jacobian.shape
+    return (operator @ jacobian.reshape(n, 3 * k)).reshape(n, 3, k)
+
+
+@dataclasses.dataclass(frozen=True)
+class CoefficientBounds:
+    """Quadratic priors and box bounds on the stacked coefficients ``a``.
+
+    Attributes
+    ----------
+    identity_precision : (n_id,)
+        Weight of ``θ_i²`` in the energy (``β / σ_i²``).
+    expression_precision : (n_ex,)
+        Weight of ``ψ_kj²`` for every scan.
+    identity_lower, identity_upper : (n_id,)
+    expression_lower, expression_upper : (n_ex,)
+        Bounds on ``θ`` and on every ``ψ_k``.
+    """
+
+    identity_precision: np.ndarray
+    expression_precision: np.ndarray
+    identity_lower: np.ndarray
+    identity_upper: np.ndarray
+    expression_lower: np.ndarray
+    expression_upper: np.ndarray
+
+    def stacked(self, n_scans: int):
+        """``(precision, lower, upper)`` each ``(n_id + K n_ex,)`` for ``K`` scans."""
+        def stack(a, b):
+            return np.concatenate([a, np.tile(b, n_scans)])
+        return (stack(self.identity_precision, self.expression_precision),
+                stack(self.identity_lower, self.expression_lower),
+                stack(self.identity_upper, self.expression_upper))
+
+
+def _residuals(t: ScanTerms, operator: sp.csr_matrix, mean: np.ndarray,
+               offsets: np.ndarray | None):
+    """``c − o − u`` and ``L(o + u − S)``, both ``(N, 3)``: the residuals at ``a = 0``."""
+    data = t.targets - t.offset
+    detail = operator @ (t.offset - mean)
+    if offsets is not None:
+        data = data - offsets
+        detail = detail + operator @ offsets
+    return data, detail
+
+
+def _weighted(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``√w · values`` as a float32 ``(3N, n)`` matrix for a Gram product."""
+    # float32 halves the cost of the dominant products; entries keep ~1e-7 relative accuracy,
+    # far below what the Gauss-Newton iteration needs, and every solve runs in float64.
+    scaled = values * np.sqrt(weights).astype(np.float32)[:, None, None]
+    return scaled.reshape(-1, values.shape[2])
+
+
+def _gram_pair(jacobian: np.ndarray, detail: np.ndarray, weights: np.ndarray,
+               regularizer_weights: np.ndarray, other: tuple | None = None):
+    """``Jᵀ W J' + (LJ)ᵀ Ω (LJ')`` where ``other = (J', LJ')`` (default ``J' = J``)."""
+    a = _weighted(jacobian, weights)
+    b = _weighted(detail, regularizer_weights)
+    if other is None:
+        return (a.T @ a + b.T @ b).astype(np.float64)
+    a2 = _weighted(other[0], weights)
+    b2 = _weighted(other[1], regularizer_weights)
+    return (a.T @ a2 + b.T @ b2).astype(np.float64)
+
+
+def normal_equations(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.ndarray,
+                     bounds: CoefficientBounds, offsets: np.ndarray | None = None):
+    """Dense normal equations ``H a = g`` over ``a = (θ, ψ_1..ψ_K)`` with ``U*`` fixed.
+
+    Returns
+    -------
+    hessian : (P, P)
+        Including the priors; it does not depend on ``offsets``.
+    gradient : (P,)
+    """
+    return coefficient_hessian(terms, bounds), coefficient_gradient(terms, operator, mean,
+                                                                    offsets)
+
+
+def coefficient_hessian(terms: list[ScanTerms], bounds: CoefficientBounds) -> np.ndarray:
+    """The ``(P, P)`` Hessian of the energy in ``a = (θ, ψ_1..ψ_K)``, priors included.
+
+    When every scan shares one identity Jacobian (a linear model), the identity block is one
+    Gram product with the scans' weights summed instead of K products.
+    """
+    n_id, n_ex, n_scans = _sizes(terms)
+    n_params = n_id + n_scans * n_ex
+    hessian = np.zeros((n_params, n_params))
+    shared = all(t.jacobians is terms[0].jacobians for t in terms)
+    single = [t.jacobians.single for t in terms]
+    if shared:
+        hessian[:n_id, :n_id] = _gram_pair(single[0][0], single[0][1],
+                                           sum(t.weights for t in terms),
+                                           sum(t.regularizer_weights for t in terms))
+    for k, (t, (j_id, l_id, j_ex, l_ex)) in enumerate(zip(terms, single, strict=True)):
+        ex = slice(n_id + k * n_ex, n_id + (k + 1) * n_ex)
+        if not shared:
+            hessian[:n_id, :n_id] += _gram_pair(j_id, l_id, t.weights, t.regularizer_weights)
+        cross = _gram_pair(j_id, l_id, t.weights, t.regularizer_weights, (j_ex, l_ex))
+        hessian[:n_id, ex] = cross
+        hessian[ex, :n_id] = cross.T
+        hessian[ex, ex] = _gram_pair(j_ex, l_ex, t.weights, t.regularizer_weights)
+    precision, _, _ = bounds.stacked(n_scans)
+    hessian[np.diag_indices_from(hessian)] += precision
+    return hessian
+
+
+def coefficient_gradient(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.ndarray,
+                         offsets: np.ndarray | None = None) -> np.ndarray:
+    """The right-hand side ``g`` ``(P,)`` of the normal equations in ``a``, ``U*`` fixed."""
+    n_id, n_ex, n_scans = _sizes(terms)
+    n = len(mean)
+    gradient = np.zeros(n_id + n_scans * n_ex)
+    for k, t in enumerate(terms):
+        ex = slice(n_id + k * n_ex, n_id + (k + 1) * n_ex)
+        data, detail = _residuals(t, operator, mean, offsets)
+        weighted_data = (t.weights[:, None] * data).reshape(3 * n)
+        weighted_detail = (t.regularizer_weights[:, None] * detail).reshape(3 * n)
+        gradient[:n_id] += (t.identity_jacobian.reshape(3 * n, n_id).T @ weighted_data
+                            - t.identity_detail.reshape(3 * n, n_id).T @ weighted_detail)
+        gradient[ex] = (t.expression_jacobian.reshape(3 * n, n_ex).T @ weighted_data
+                        - t.expression_detail.reshape(3 * n, n_ex).T @ weighted_detail)
+    return gradient
+
+
+def solve_bounded_quadratic(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
+                            upper: np.ndarray, *, max_iterations: int = 50) -> np.ndarray:
+    """Exact minimiser of ``½ aᵀ H a − gᵀ a`` subject to ``lower ≤ a ≤ upper``.
+
+    The primal–dual active-set method (Hintermüller, Ito & Kunisch 2002): guess which
+    variables sit on a bound from the current point and multipliers, solve for the free
+    ones with the others clamped, repeat until the guess no longer changes, at which point
+    the KKT conditions hold exactly. It usually needs a handful of dense solves.
+
+    Parameters
+    ----------
+    hessian : (P, P) symmetric positive definite
+    gradient : (P,)
+    lower, upper : (P,)
+        Bounds (``∓inf`` where unbounded).
+    """
+    n = len(gradient)
+
+    def solve_free(free: np.ndarray, x: np.ndarray) -> np.ndarray:
+        x = x.copy()
+        rhs = gradient[free] - hessian[np.ix_(free, ~free)] @ x[~free]
+        try:
+            factor = la.cho_factor(hessian[np.ix_(free, free)], check_finite=False)
+        except la.LinAlgError:
+            raise FittingError("the normal equations are singular; check that the scans "
+                               "overlap the model and that the priors are positive") from None
+        x[free] = la.cho_solve(factor, rhs, check_finite=False)
+        return x
+
+    x = solve_free(np.ones(n, bool), np.zeros(n))
+    if np.all(x >= lower) and np.all(x <= upper):
+        return x
+    # c only balances primal and dual units; the method's fixed point does not depend on it
+    c = float(np.mean(np.diag(hessian)))
+    multiplier = np.zeros(n)
+    at_lower = at_upper = np.zeros(n, bool)
+    for _ in range(max_iterations):
+        new_lower = np.isfinite(lower) & (multiplier + c * (lower - x) > 0)
+        new_upper = np.isfinite(upper) & (multiplier + c * (upper - x) < 0) & ~new_lower
+        if np.array_equal(new_lower, at_lower) and np.array_equal(new_upper, at_upper) and _:
+            break
+        at_lower, at_upper = new_lower, new_upper
+        start = np.where(at_lower, lower, np.where(at_upper, upper, x))
+        x = solve_free(~(at_lower | at_upper), start)
+        multiplier = hessian @ x - gradient
+        multiplier[~(at_lower | at_upper)] = 0.0
+    else:
+        log.warning("bounded solve: active set still changing after %d iterations",
+                    max_iterations)
+    return np.clip(x, lower, upper)
+
+
+def _split(solution: np.ndarray, n_id: int, n_ex: int, n_scans: int):
+    return solution[:n_id], solution[n_id:].reshape(n_scans, n_ex)
+
+
+def _sizes(terms: list[ScanTerms]) -> tuple[int, int, int]:
+    return (terms[0].identity_jacobian.shape[2], terms[0].expression_jacobian.shape[2],
+            len(terms))
+
+
+def coefficient_energy_gradient(terms: list[ScanTerms], operator: sp.csr_matrix,
+                                mean: np.ndarray, bounds: CoefficientBounds,
+                                identity: np.ndarray, expressions: np.ndarray,
+                                offsets: np.ndarray | None = None) -> np.ndarray:
+    """Half the gradient ``(P,)`` of the quadratic energy with respect to ``a`` at ``a``."""
+    n_id, n_ex, n_scans = _sizes(terms)
+    n = len(mean)
+    gradient = np.zeros(n_id + n_scans * n_ex)
+    for k, (t, psi) in enumerate(zip(terms, expressions, strict=True)):
+        ex = slice(n_id + k * n_ex, n_id + (k + 1) * n_ex)
+        m = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi
+        if offsets is not None:
+            m = m + offsets
+        data = (t.weights[:, None] * (m - t.targets)).reshape(3 * n)
+        detail = (t.regularizer_weights[:, None] * (operator @ (m - mean))).reshape(3 * n)
+        gradient[:n_id] += (t.identity_jacobian.reshape(3 * n, n_id).T @ data
+                            + t.identity_detail.reshape(3 * n, n_id).T @ detail)
+        gradient[ex] = (t.expression_jacobian.reshape(3 * n, n_ex).T @ data
+                        + t.expression_detail.reshape(3 * n, n_ex).T @ detail)
+    precision, _, _ = bounds.stacked(n_scans)
+    return gradient + precision * np.concatenate([identity, np.asarray(expressions).ravel()])
+
+
+def solve_coefficients(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.ndarray,
+                       bounds: CoefficientBounds, *, offsets: np.ndarray | None = None,
+                       hessian: np.ndarray | None = None, identity: np.ndarray | None = None,
+                       expressions: np.ndarray | None = None):
+    """Pass-1 step: minimiser over ``θ`` and every ``ψ_k`` with ``U*`` fixed.
+
+    With ``hessian=None`` this is the exact minimiser of the quadratic. A Hessian computed
+    at an earlier iteration (the weights change little between outer iterations) can be
+    passed together with the current ``identity`` and ``expressions``: the step then uses
+    the exact gradient at the current point with that Hessian, a modified Newton step whose
+    fixed points are exactly the minimisers, at a fraction of the cost.
+
+    Parameters
+    ----------
+    terms : list of ScanTerms
+        One per scan.
+    operator : (N, N) sparse
+        The detail operator ``L``.
+    mean : (N, 3)
+        The model mean ``S`` the detail deviation is measured against.
+    bounds : CoefficientBounds
+    offsets : (N, 3), optional
+        A fixed ``U*`` added to every instance.
+    hessian : (P, P), optional
+        Reuse this Hessian (from :func:`coefficient_hessian`).
+    identity, expressions : (n_id,), (K, n_ex), optional
+        The current point; required with ``hessian``.
+
+    Returns
+    -------
+    identity : (n_id,)
+    expressions : (K, n_ex)
+    """
+    n_id, n_ex, n_scans = _sizes(terms)
+    _, lower, upper = bounds.stacked(n_scans)
+    if hessian is None:
+        hessian = coefficient_hessian(terms, bounds)
+        gradient = coefficient_gradient(terms, operator, mean, offsets)
+        return _split(solve_bounded_quadratic(hessian, gradient, lower, upper), n_id, n_ex,
+                      n_scans)
+    current = np.concatenate([identity, np.asarray(expressions).ravel()])
+    gradient = coefficient_energy_gradient(terms, operator, mean, bounds, identity,
+                                           expressions, offsets)
+    step = solve_bounded_quadratic(hessian, -gradient, lower - current, upper - current)
+    return _split(current + step, n_id, n_ex, n_scans)
+
+
+def _factor(matrix: sp.spmatrix):
+    """Sparse Cholesky solve function of an SPD matrix (cholespy, i.e. CHOLMOD)."""
+    import cholespy
+
+    matrix = sp.csr_matrix(matrix)
+    matrix.sort_indices()
+    solver = cholespy.CholeskySolverD(matrix.shape[0], matrix.indptr.astype(np.int32),
+                                      matrix.indices.astype(np.int32),
+                                      matrix.data.astype(np.float64), cholespy.MatrixType.CSR)
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        rhs = np.ascontiguousarray(rhs, dtype=np.float64)
+        out = np.zeros_like(rhs)
+        solver.solve(rhs, out)
+        return out
+
+    return solve
+
+
+def offset_system(terms: list[ScanTerms], operator: sp.csr_matrix, offset_weight: float):
+    """The ``u``-block ``A = Σ_k (W_k + Lᵀ Ω_k L) + μ I`` ``(N, N)`` and its solver."""
+    n = operator.shape[0]
+    weights = sum(t.weights for t in terms) + offset_weight
+    # Σ_k Lᵀ Ω_k L as one product of the stacked √Ω_k L.
+    stacked = sp.vstack([sp.diags(np.sqrt(t.regularizer_weights)) @ operator for t in terms])
+    block = (stacked.T @ stacked + sp.diags(weights)).tocsr()
+    return block, _factor(block)
+
+
+def _offset_rhs(terms, operator, mean, identity, expressions):
+    """``g_u − H_ua a`` ``(N, 3)``: the u-block right-hand side with ``a`` fixed."""
+    rhs = np.zeros_like(mean)
+    operator_t = operator.T.tocsr()
+    for t, psi in zip(terms, expressions, strict=True):
+        m0 = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi
+        rhs += t.weights[:, None] * (t.targets - m0)
+        rhs -= operator_t @ (t.regularizer_weights[:, None] * (operator @ (m0 - mean)))
+    return rhs
+
+
+def solve_coefficients_and_offsets(terms: list[ScanTerms], operator: sp.csr_matrix,
+                                   mean: np.ndarray, bounds: CoefficientBounds, *,
+                                   offset_weight: float):
+    """Pass-2 step, exact: joint minimiser over ``θ``, every ``ψ_k`` and ``U*`` (Schur).
+
+    The reference solver of pass 2. Its cost is dominated by the ``3P`` right-hand sides
+    of ``A⁻¹ H_ua``; :func:`alternate_coefficients_and_offsets` reaches the same minimiser
+    for a fraction of that (see its docstring and the convergence test).
+
+    Parameters
+    ----------
+    terms, operator, mean, bounds
+        As for :func:`solve_coefficients`.
+    offset_weight : float
+        ``μ``, the weight of ``‖U*‖²`` (keeps ``U*`` zero where nothing asks for it and
+        makes the ``u``-block positive definite where no scan has data).
+
+    Returns
+    -------
+    identity : (n_id,)
+    expressions : (K, n_ex)
+    offsets : (N, 3)
+        ``U*``.
+    """
+    n = len(mean)
+    n_id, n_ex, n_scans = _sizes(terms)
+    n_params = n_id + n_scans * n_ex
+    hessian, gradient = normal_equations(terms, operator, mean, bounds)
+    _, lower, upper = bounds.stacked(n_scans)
+
+    operator_t = operator.T.tocsr()
+    coupling = np.zeros((n, 3, n_params))
+    gradient_u = np.zeros((n, 3))
+    for k, t in enumerate(terms):
+        index = np.r_[0:n_id, n_id + k * n_ex: n_id + (k + 1) * n_ex]
+        basis = np.concatenate([t.identity_jacobian, t.expression_jacobian], axis=2)
+        detail = np.concatenate([t.identity_detail, t.expression_detail], axis=2)
+        p = len(index)
+        coupling[:, :, index] += (
+            t.weights[:, None, None] * basis
+            + (operator_t @ (t.regularizer_weights[:, None, None] * detail).reshape(n, 3 * p)
+               ).reshape(n, 3, p))
+        data, detail_res = _residuals(t, operator, mean, None)
+        gradient_u += (t.weights[:, None] * data
+                       - operator_t @ (t.regularizer_weights[:, None] * detail_res))
+    _, solve = offset_system(terms, operator, offset_weight)
+
+    # One factorisation, 3P + 3 right-hand sides: X = A⁻¹ H_ua and y = A⁻¹ g_u.
+    solved = solve(np.concatenate([coupling.reshape(n, 3 * n_params), gradient_u], axis=1))
+    x = solved[:, : 3 * n_params].reshape(n, 3, n_params)
+    y = solved[:, 3 * n_params:]
+    coupling_flat = coupling.reshape(3 * n, n_params)
+    reduced = hessian - coupling_flat.T @ x.reshape(3 * n, n_params)
+    reduced = 0.5 * (reduced + reduced.T)
+    reduced_rhs = gradient - coupling_flat.T @ y.reshape(3 * n)
+    solution = solve_bounded_quadratic(reduced, reduced_rhs, lower, upper)
+    offsets = y - np.einsum("ncp,p->nc", x, solution)
+    identity, expressions = _split(solution, n_id, n_ex, n_scans)
+    return identity, expressions, offsets
+
+
+def alternate_coefficients_and_offsets(terms: list[ScanTerms], operator: sp.csr_matrix,
+                                       mean: np.ndarray, bounds: CoefficientBounds,
+                                       offsets: np.ndarray, *, offset_weight: float,
+                                       sweeps: int = 1, hessian: np.ndarray | None = None,
+                                       identity: np.ndarray | None = None,
+                                       expressions: np.ndarray | None = None):
+    """Pass-2 step by block coordinate descent: ``a`` with ``U*`` fixed, then ``U*``, then ``a``.
+
+    Each half-step is an exact minimisation of the same convex quadratic as
+    :func:`solve_coefficients_and_offsets`, so the energy never increases and the sweeps
+    converge to the joint minimiser (block Gauss–Seidel on an SPD system); the test suite
+    checks that they reach the Schur solution's energy. Inside the outer loop, where the
+    correspondences change every iteration anyway, one sweep per iteration is enough, and a
+    sweep costs one ``N × N`` factorisation with 3 right-hand sides plus two small dense
+    solves, instead of ``3P`` right-hand sides.
+
+    Parameters
+    ----------
+    offsets : (N, 3)
+        The current ``U*`` (start of the sweep).
+    sweeps : int
+        Number of (U*, a) sweeps after the first ``a`` step.
+    hessian, identity, expressions
+        As for :func:`solve_coefficients` (a reused Hessian and the current point); without
+        them the Hessian is computed here.
+
+    Returns
+    -------
+    identity, expressions, offsets
+        As :func:`solve_coefficients_and_offsets`.
+    """
+    if hessian is None:
+        hessian = coefficient_hessian(terms, bounds)
+        identity, expressions = solve_coefficients(terms, operator, mean, bounds,
+                                                   offsets=offsets)
+    _, solve = offset_system(terms, operator, offset_weight)
+
+    def coefficient_step(u, identity, expressions):
+        return solve_coefficients(terms, operator, mean, bounds, offsets=u, hessian=hessian,
+                                  identity=identity, expressions=expressions)
+
+    identity, expressions = coefficient_step(offsets, identity, expressions)
+    for _ in range(sweeps):
+        offsets = solve(_offset_rhs(terms, operator, mean, identity, expressions))
+        identity, expressions = coefficient_step(offsets, identity, expressions)
+    return identity, expressions, offsets
+
+
+def quadratic_energy(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.ndarray,
+                     bounds: CoefficientBounds, identity: np.ndarray, expressions: np.ndarray,
+                     offsets: np.ndarray | None = None, offset_weight: float = 0.0) -> float:
+    """The quadratic model energy the two solvers minimise (for tests and diagnostics)."""
+    precision, _, _ = bounds.stacked(len(terms))
+    stacked = np.concatenate([identity, np.asarray(expressions).reshape(-1)])
+    energy = float(np.sum(precision * stacked**2))
+    u = np.zeros_like(mean) if offsets is None else offsets
+    for t, psi in zip(terms, expressions, strict=True):
+        m = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi + u
+        diff = m - t.targets
+        detail = operator @ (m - mean)
+        energy += float(np.einsum("i,ij,ij->", t.weights, diff, diff))
+        energy += float(np.einsum("i,ij,ij->", t.regularizer_weights, detail, detail))
+    return energy + offset_weight * float(np.sum(u * u))

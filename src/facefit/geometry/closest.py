@@ -1,0 +1,320 @@
+"""Closest points on a scan: the data term of the fitting.
+
+One :class:`ClosestPoints` index per scan is built once (libigl's AABB tree over the
+triangles, exact in float64, plus a scipy KD-tree over the vertices) and answers many queries
+at once. For point clouds the "surface" is the set of points with their tangent planes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import igl
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facefit.errors import InvalidInputError
+from facefit.geometry.scan import boundary_vertex_mask, edge_use_counts, estimate_point_normals
+
+__all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
+
+#: Barycentric tolerance for "the closest point lies on this edge / at this vertex". Closest
+#: points on an edge come out of the AABB query with a zero coordinate up to rounding (~1e-12).
+BARY_TOL = 1e-7
+
+
+@dataclass
+class ClosestPointResult:
+    """Closest-point answers for ``Q`` query points (arrays in the scan frame, mm).
+
+    Attributes
+    ----------
+    vertex_index : (Q,) int64
+        Closest scan vertex.
+    vertex_point : (Q, 3) float64
+        Its position ``t_m``.
+    face_index : (Q,) int64
+        Triangle of the closest surface point; -1 for point clouds.
+    surface_point : (Q, 3) float64
+        Closest point on the surface (the closest vertex for clouds).
+    barycentric : (Q, 3) float64
+        Of ``surface_point`` in its triangle (``(1, 0, 0)`` for clouds).
+    plane_point : (Q, 3) float64
+        Projection ``p_m`` of the query onto the plane of that triangle (for clouds, the
+        tangent plane of the closest point).
+    normal : (Q, 3) float64
+        Unit normal of that triangle (vertex normal for clouds).
+    on_boundary : (Q,) bool
+        The closest surface point lies on a border/hole edge or a border vertex.
+    distance : (Q,) float64
+        Distance from the query to ``surface_point``.
+    """
+
+    vertex_index: np.ndarray
+    vertex_point: np.ndarray
+    face_index: np.ndarray
+    surface_point: np.ndarray
+    barycentric: np.ndarray
+    plane_point: np.ndarray
+    normal: np.ndarray
+    on_boundary: np.ndarray
+    distance: np.ndarray
+
+    def subset(self, mask: np.ndarray) -> ClosestPointResult:
+        """The answers for ``mask`` (bool or index array) only."""
+        return ClosestPointResult(**{k: v[mask] for k, v in self.__dict__.items()})
+
+
+class ClosestPoints:
+    """Closest-point index over a triangle mesh or a point cloud, built once.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+        Scan vertices (mm).
+    faces : (F, 3) int or None
+        Triangles; ``None`` or empty for a point cloud.
+    normals : (V, 3) float, optional
+        Vertex normals for point clouds (estimated by PCA when absent). Ignored for meshes,
+        whose triangle normals follow the winding.
+    boundary_vertices : (V,) bool, optional
+        Border vertices; computed from the triangles for meshes, none for clouds unless given.
+    """
+
+    def __init__(
+        self,
+        vertices: np.ndarray,
+        faces: np.ndarray | None,
+        *,
+        normals: np.ndarray | None = None,
+        boundary_vertices: np.ndarray | None = None,
+    ) -> None:
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+            raise InvalidInputError(f"vertices must be (V, 3) with V > 0, got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise InvalidInputError("vertices contain NaN or inf")
+        f = np.zeros((0, 3), np.int64) if faces is None else np.asarray(faces)
+        f = np.ascontiguousarray(f, dtype=np.int64).reshape(-1, 3)
+        if len(f) and (f.min() < 0 or f.max() >= len(v)):
+            raise InvalidInputError("face indices out of range")
+        self.vertices = v
+        self.faces = f
+        self.kdtree = cKDTree(v)
+        if len(f):
+            self._tree = igl.AABB()
+            self._tree.init(v, f)
+            a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+            cross = np.cross(b - a, c - a)
+            norm = np.linalg.norm(cross, axis=1)
+            self.face_normals = np.zeros_like(cross)
+            ok = norm > 0
+            self.face_normals[ok] = cross[ok] / norm[ok, None]
+            self.normals = None
+            if boundary_vertices is None:
+                boundary_vertices = boundary_vertex_mask(f, len(v))
+            self._border_edge = _face_border_edges(f)
+            # Triangles touching the border at all: the only ones whose points can be on it.
+            self._face_on_border = self._border_edge.any(1) | boundary_vertices[f].any(1)
+        else:
+            self._tree = None
+            if normals is None:
+                normals = estimate_point_normals(v)
+            n = np.asarray(normals, dtype=np.float64)
+            if n.shape != v.shape:
+                raise InvalidInputError(f"normals must be {v.shape}, got {n.shape}")
+            self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            if boundary_vertices is None:
+                boundary_vertices = np.zeros(len(v), dtype=bool)
+        bv = np.asarray(boundary_vertices, dtype=bool)
+        if bv.shape != (len(v),):
+            raise InvalidInputError(f"boundary_vertices must be ({len(v)},), got {bv.shape}")
+        self.boundary_vertices = bv
+
+    @property
+    def is_point_cloud(self) -> bool:
+        return len(self.faces) == 0
+
+    @classmethod
+    def from_scan(cls, scan) -> ClosestPoints:
+        """Index a :class:`facefit.geometry.scan.Scan` (keeps its normals and borders)."""
+        return cls(
+            scan.vertices,
+            scan.faces,
+            normals=scan.normals if scan.is_point_cloud else None,
+            boundary_vertices=scan.boundary_vertices,
+        )
+
+    def nearest_vertex(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Q,) distances and (Q,) indices of the closest vertices."""
+        q = _as_queries(points)
+        dist, idx = self.kdtree.query(q, workers=_workers(len(q)))
+        return dist, idx.astype(np.int64)
+
+    def surface_query(
+        self, points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The part of :meth:`query` that ICP needs, without the nearest-vertex search.
+
+        Returns
+        -------
+        surface_point : (Q, 3) float64
+        normal : (Q, 3) float64
+        on_boundary : (Q,) bool
+        distance : (Q,) float64
+        """
+        if self._tree is None:
+            r = self.query(points)
+            return r.surface_point, r.normal, r.on_boundary, r.distance
+        q = _as_queries(points)
+        sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
+        fidx = np.asarray(fidx, dtype=np.int64)
+        closest = np.asarray(closest, dtype=np.float64)
+        return (
+            closest,
+            self.face_normals[fidx],
+            self._boundary_of(fidx, closest),
+            np.sqrt(np.maximum(np.asarray(sqd, dtype=np.float64), 0.0)),
+        )
+
+    def _boundary_of(self, fidx: np.ndarray, closest: np.ndarray) -> np.ndarray:
+        """(Q,) bool: ``closest`` (in triangle ``fidx``) is on a border edge or vertex."""
+        candidates = self._face_on_border[fidx]
+        out = np.zeros(len(fidx), dtype=bool)
+        if not candidates.any():
+            return out
+        tri = self.faces[fidx[candidates]]
+        bary = _barycentric(closest[candidates], *(self.vertices[tri[:, k]] for k in range(3)))
+        on_edge = (bary <= BARY_TOL) & self._border_edge[fidx[candidates]]
+        at_vertex = (bary >= 1.0 - BARY_TOL) & self.boundary_vertices[tri]
+        out[candidates] = on_edge.any(1) | at_vertex.any(1)
+        return out
+
+    def query(self, points: np.ndarray) -> ClosestPointResult:
+        """Closest vertex, closest surface point, plane projection and border flag.
+
+        Parameters
+        ----------
+        points : (Q, 3) float
+            Query points in the scan frame.
+
+        Returns
+        -------
+        ClosestPointResult
+        """
+        q = _as_queries(points)
+        _, vidx = self.kdtree.query(q, workers=_workers(len(q)))
+        vidx = vidx.astype(np.int64)
+        tm = self.vertices[vidx]
+        if self._tree is None:
+            n = self.normals[vidx]
+            offset = np.einsum("ij,ij->i", q - tm, n)
+            return ClosestPointResult(
+                vertex_index=vidx,
+                vertex_point=tm,
+                face_index=np.full(len(q), -1, dtype=np.int64),
+                surface_point=tm.copy(),
+                barycentric=np.tile([1.0, 0.0, 0.0], (len(q), 1)),
+                plane_point=q - offset[:, None] * n,
+                normal=n,
+                on_boundary=self.boundary_vertices[vidx],
+                distance=np.linalg.norm(q - tm, axis=1),
+            )
+        sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
+        fidx = np.asarray(fidx, dtype=np.int64)
+        closest = np.asarray(closest, dtype=np.float64)
+        tri = self.faces[fidx]
+        bary = _barycentric(closest, *(self.vertices[tri[:, k]] for k in range(3)))
+        n = self.face_normals[fidx]
+        offset = np.einsum("ij,ij->i", q - self.vertices[tri[:, 0]], n)
+        plane = q - offset[:, None] * n
+        degenerate = ~np.any(n != 0, axis=1)
+        plane[degenerate] = closest[degenerate]
+        on_edge = (bary <= BARY_TOL) & self._border_edge[fidx]
+        at_vertex = (bary >= 1.0 - BARY_TOL) & self.boundary_vertices[tri]
+        return ClosestPointResult(
+            vertex_index=vidx,
+            vertex_point=tm,
+            face_index=fidx,
+            surface_point=closest,
+            barycentric=bary,
+            plane_point=plane,
+            normal=n,
+            on_boundary=on_edge.any(1) | at_vertex.any(1),
+            distance=np.sqrt(np.maximum(np.asarray(sqd, dtype=np.float64), 0.0)),
+        )
+
+
+def paper_distance(
+    points: np.ndarray, result: ClosestPointResult
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's data term ``min(‖m − t_m‖², ‖m − p_m‖²)`` per query.
+
+    Parameters
+    ----------
+    points : (Q, 3) float
+        The queries ``m`` that produced ``result``.
+    result : ClosestPointResult
+
+    Returns
+    -------
+    sqdist : (Q,) float64
+        Squared distance (mm²).
+    use_plane : (Q,) bool
+        True where the plane branch ``‖m − p_m‖²`` is the smaller one.
+    """
+    q = _as_queries(points)
+    if len(q) != len(result.vertex_index):
+        raise InvalidInputError(
+            f"{len(q)} points but the result has {len(result.vertex_index)} answers"
+        )
+    d_vertex = np.einsum("ij,ij->i", q - result.vertex_point, q - result.vertex_point)
+    d_plane = np.einsum("ij,ij->i", q - result.plane_point, q - result.plane_point)
+    use_plane = d_plane < d_vertex
+    return np.where(use_plane, d_plane, d_vertex), use_plane
+
+
+def _workers(n: int) -> int:
+    # Starting threads costs more than small queries take (ICP calls this hundreds of times).
+    return -1 if n >= 20_000 else 1
+
+
+def _as_queries(points: np.ndarray) -> np.ndarray:
+    q = np.ascontiguousarray(points, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise InvalidInputError(f"query points must be (Q, 3), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise InvalidInputError("query points contain NaN or inf")
+    return q
+
+
+def _face_border_edges(faces: np.ndarray) -> np.ndarray:
+    """(F, 3) bool: the edge opposite corner k of face f is used by no other triangle."""
+    e = np.sort(faces[:, [[1, 2], [2, 0], [0, 1]]].reshape(-1, 2), axis=1)
+    return (edge_use_counts(e) == 1).reshape(-1, 3)
+
+
+def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(Q, 3) barycentric coordinates of points lying in their triangles (a, b, c).
+
+    Degenerate triangles fall back to the nearest corner.
+    """
+    v0, v1, v2 = b - a, c - a, p - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    denom = d00 * d11 - d01 * d01
+    ok = denom > 1e-300
+    safe = np.where(ok, denom, 1.0)
+    w1 = (d11 * d20 - d01 * d21) / safe
+    w2 = (d00 * d21 - d01 * d20) / safe
+    bary = np.stack([1.0 - w1 - w2, w1, w2], axis=1)
+    if not ok.all():
+        corners = np.stack([a, b, c], axis=1)[~ok]
+        nearest = np.argmin(np.linalg.norm(corners - p[~ok, None], axis=2), axis=1)
+        bary[~ok] = np.eye(3)[nearest]
+    # The closest point is inside its triangle; clip rounding so edge points read exactly 0.
+    bary = np.clip(bary, 0.0, 1.0)
+    return bary / bary.sum(1, keepdims=True)

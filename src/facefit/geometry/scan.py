@@ -1,0 +1,538 @@
+"""Loading and validating 3D scans (meshes and point clouds) in millimetres.
+
+Parsing is delegated to trimesh (``process=False`` so vertex order is kept) except for
+``.xyz`` point clouds, which are plain text. Everything is then validated and cleaned with
+vectorised numpy/scipy code: non-finite coordinates and bad indices are errors; degenerate and
+duplicate triangles and small disconnected pieces are dropped (and logged with counts); the
+unit is inferred or checked against the size of a human head.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from facefit.errors import FileFormatError, InvalidInputError
+
+__all__ = [
+    "UNIT_TO_MM",
+    "Scan",
+    "boundary_vertex_mask",
+    "estimate_point_normals",
+    "infer_units",
+    "load_scan",
+    "vertex_normals",
+]
+
+log = logging.getLogger(__name__)
+
+UNIT_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+#: Largest bounding-box side (mm) that a scan of a head, a face, or a head with shoulders
+#: can plausibly have. Outside it the unit is probably wrong.
+PLAUSIBLE_EXTENT_MM = (60.0, 1200.0)
+#: Typical largest side of a head scan (mm); "auto" picks the unit closest to it (log scale).
+TYPICAL_EXTENT_MM = 220.0
+MAX_VERTICES = 50_000_000
+#: A connected piece is kept when it has at least this fraction of the largest piece's area.
+KEEP_COMPONENT_FRACTION = 0.1
+#: ... or at least this fraction when it lies inside the largest piece's bounding box.
+KEEP_INSIDE_FRACTION = 5e-4
+MESH_SUFFIXES = {".ply", ".obj", ".stl", ".off", ".glb", ".gltf"}
+CLOUD_SUFFIXES = {".xyz", ".pts", ".txt"}
+
+
+@dataclass
+class Scan:
+    """A scan in millimetres.
+
+    Attributes
+    ----------
+    vertices : (V, 3) float64
+        Positions in mm (already multiplied by ``to_mm``).
+    faces : (F, 3) int64
+        Triangles; ``(0, 3)`` for a point cloud.
+    normals : (V, 3) float64
+        Unit vertex normals, oriented outwards (away from the scan's interior / towards the
+        cameras). Area-weighted face normals for meshes, PCA of neighbours for clouds.
+    path : Path or None
+        The file it came from.
+    units : str
+        Unit of the file: ``"mm"``, ``"cm"`` or ``"m"``.
+    to_mm : float
+        Factor that was applied to the file's coordinates (divide by it to write back).
+    boundary_vertices : (V,) bool
+        Vertices on a border or hole edge (for clouds: points at the rim of the sampled area).
+    source_indices : (V,) int64
+        Index of each vertex in the file (vertices of dropped pieces are removed).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    path: Path | None = None
+    units: str = "mm"
+    to_mm: float = 1.0
+    boundary_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    source_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def is_point_cloud(self) -> bool:
+        """True when the scan has no triangles."""
+        return len(self.faces) == 0
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    @classmethod
+    def from_arrays(
+        cls,
+        vertices: np.ndarray,
+        faces: np.ndarray | None = None,
+        *,
+        units: str = "mm",
+        path: str | PathLike | None = None,
+    ) -> Scan:
+        """Validate and clean arrays into a scan.
+
+        Parameters
+        ----------
+        vertices : (V, 3) float
+            Positions in ``units``.
+        faces : (F, 3) int, optional
+            Triangles; ``None`` or empty for a point cloud.
+        units : {"mm", "cm", "m", "auto"}
+            Unit of ``vertices``; ``"auto"`` infers it from the size.
+        path : path, optional
+            Only used in messages and stored on the scan.
+        """
+        where = path if path is not None else "<arrays>"
+        return _build_scan(vertices, faces, units=units, path=path, where=str(where))
+
+
+def load_scan(path: str | PathLike, *, units: str = "auto") -> Scan:
+    """Read a scan from PLY, OBJ, STL, OFF, GLB/GLTF (mesh or points) or XYZ (points).
+
+    Parameters
+    ----------
+    path : path
+        The file.
+    units : {"auto", "mm", "cm", "m"}
+        Unit of the file's coordinates. ``"auto"`` picks the one that makes the scan
+        head-sized and logs it; an explicit unit that makes it implausible logs a warning.
+
+    Returns
+    -------
+    Scan
+        In millimetres, cleaned (see :func:`Scan.from_arrays`).
+
+    Raises
+    ------
+    FileFormatError
+        Missing, empty, unreadable or invalid file.
+    InvalidInputError
+        Unknown ``units``.
+    """
+    p = Path(path)
+    _check_units_arg(units)
+    if not p.exists():
+        raise FileFormatError(p, "file not found")
+    if not p.is_file():
+        raise FileFormatError(p, "expected a file, found a directory or special file")
+    if p.stat().st_size == 0:
+        raise FileFormatError(p, "file is empty")
+    suffix = p.suffix.lower()
+    if suffix in CLOUD_SUFFIXES:
+        vertices, faces = _read_xyz(p), None
+    elif suffix in MESH_SUFFIXES:
+        vertices, faces = _read_with_trimesh(p, suffix)
+    else:
+        raise FileFormatError(
+            p, f"unsupported extension {suffix!r}; expected one of "
+            f"{sorted(MESH_SUFFIXES | CLOUD_SUFFIXES)}"
+        )
+    return _build_scan(vertices, faces, units=units, path=p, where=str(p))
+
+
+def _check_units_arg(units: str) -> None:
+    if units != "auto" and units not in UNIT_TO_MM:
+        raise InvalidInputError(f"units must be 'auto', 'mm', 'cm' or 'm', got {units!r}")
+
+
+def _read_xyz(path: Path) -> np.ndarray:
+    try:
+        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+    except ValueError as exc:
+        raise FileFormatError(path, f"expected rows of numbers 'x y z [...]': {exc}") from exc
+    if data.size == 0:
+        raise FileFormatError(path, "no points found")
+    if data.shape[1] < 3:
+        raise FileFormatError(path, f"expected at least 3 columns (x y z), found {data.shape[1]}")
+    # Extra columns (normals, colours) are ignored: normals are re-estimated consistently.
+    return data[:, :3]
+
+
+def _read_with_trimesh(path: Path, suffix: str) -> tuple[np.ndarray, np.ndarray | None]:
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, process=False, force=None)
+    except Exception as exc:  # trimesh raises many unrelated types on corrupt input
+        raise FileFormatError(path, f"could not parse as {suffix[1:].upper()}: {exc}") from exc
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump() if hasattr(g, "vertices")] if loaded.geometry else []
+        meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
+        if meshes:
+            loaded = trimesh.util.concatenate(meshes)
+        elif geoms:
+            loaded = geoms[0]
+        else:
+            raise FileFormatError(path, "expected a mesh or point cloud, found an empty scene")
+    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    faces = None
+    if isinstance(loaded, trimesh.Trimesh):
+        faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
+    if vertices.ndim != 2 or vertices.shape[0] == 0:
+        raise FileFormatError(path, "expected vertices, found none")
+    if suffix == ".stl" and faces is not None and len(faces):
+        # STL stores each triangle with its own three corners; weld them into a mesh.
+        vertices, faces = _merge_duplicate_vertices(vertices, faces)
+    return vertices, faces
+
+
+def _merge_duplicate_vertices(
+    vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    finite = np.all(np.isfinite(vertices), axis=1)
+    if not finite.all():
+        return vertices, faces  # reported as an error later, with the original indices
+    unique, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # keep first-occurrence order
+    remap = np.empty(len(order), dtype=np.int64)
+    remap[order] = np.arange(len(order))
+    return unique[order], remap[inverse.reshape(-1)][faces]
+
+
+def infer_units(extent: float) -> str:
+    """Pick the unit in which ``extent`` (the largest bounding-box side) is head-sized.
+
+    Parameters
+    ----------
+    extent : float
+        Largest side of the bounding box in file units.
+
+    Returns
+    -------
+    str
+        ``"mm"``, ``"cm"`` or ``"m"``: the one whose mm size is closest to
+        ``TYPICAL_EXTENT_MM`` on a log scale (the candidates are a factor 10 apart, so the
+        choice is unambiguous for anything from a face to a head with shoulders).
+    """
+    names = list(UNIT_TO_MM)
+    sizes = np.array([extent * UNIT_TO_MM[n] for n in names])
+    return names[int(np.argmin(np.abs(np.log(sizes / TYPICAL_EXTENT_MM))))]
+
+
+def _build_scan(
+    vertices: np.ndarray,
+    faces: np.ndarray | None,
+    *,
+    units: str,
+    path: str | PathLike | None,
+    where: str,
+) -> Scan:
+    _check_units_arg(units)
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise FileFormatError(where, f"expected vertices of shape (V, 3), found {v.shape}")
+    if len(v) == 0:
+        raise FileFormatError(where, "expected vertices, found none")
+    if len(v) > MAX_VERTICES:
+        raise FileFormatError(where, f"expected at most {MAX_VERTICES} vertices, found {len(v)}")
+    bad = ~np.all(np.isfinite(v), axis=1)
+    if bad.any():
+        raise FileFormatError(
+            where, f"expected finite coordinates, found NaN/inf in {int(bad.sum())} vertices "
+            f"(first: {int(np.flatnonzero(bad)[0])})"
+        )
+    f = np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces)
+    if f.size and (f.ndim != 2 or f.shape[1] != 3):
+        raise FileFormatError(where, f"expected triangles of shape (F, 3), found {f.shape}")
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):
+            raise FileFormatError(where, "expected integer face indices")
+    f = f.astype(np.int64).reshape(-1, 3)
+    if len(f):
+        out = (f < 0) | (f >= len(v))
+        if out.any():
+            raise FileFormatError(
+                where, f"expected face indices in [0, {len(v) - 1}], found {int(out.any(1).sum())}"
+                f" faces out of range (e.g. index {int(f[out][0])})"
+            )
+    source = np.arange(len(v), dtype=np.int64)
+    if len(f):
+        f = _drop_bad_faces(v, f, where)
+        if len(f) == 0:
+            raise FileFormatError(where, "every triangle is degenerate or duplicate")
+        v, f, source = _keep_main_components(v, f, where)
+    elif len(v) < 10:
+        raise FileFormatError(where, f"expected at least 10 points in a point cloud, found {len(v)}")
+
+    extent = float(np.max(v.max(0) - v.min(0)))
+    if extent <= 0:
+        raise FileFormatError(where, "all vertices coincide (zero extent)")
+    if units == "auto":
+        units = infer_units(extent)
+        log.info(
+            "%s: assuming units %r (largest extent %.4g in file units = %.0f mm)",
+            where, units, extent, extent * UNIT_TO_MM[units],
+        )
+    to_mm = UNIT_TO_MM[units]
+    size_mm = extent * to_mm
+    if not PLAUSIBLE_EXTENT_MM[0] <= size_mm <= PLAUSIBLE_EXTENT_MM[1]:
+        log.warning(
+            "%s: with units %r the scan is %.0f mm across, implausible for a head (expected "
+            "%.0f-%.0f mm); is the unit right? (auto would pick %r)",
+            where, units, size_mm, *PLAUSIBLE_EXTENT_MM, infer_units(extent),
+        )
+    v = v * to_mm
+    if len(f):
+        f = _orient_outwards(v, f, where)
+        normals = vertex_normals(v, f)
+        boundary = boundary_vertex_mask(f, len(v))
+    else:
+        normals = estimate_point_normals(v)
+        boundary = cloud_boundary_mask(v, normals)
+    return Scan(
+        vertices=v,
+        faces=f,
+        normals=normals,
+        path=Path(path) if path is not None else None,
+        units=units,
+        to_mm=to_mm,
+        boundary_vertices=boundary,
+        source_indices=source,
+    )
+
+
+def _drop_bad_faces(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area2 = np.linalg.norm(cross, axis=1)
+    scale = float(np.max(v.max(0) - v.min(0)))
+    # Zero area relative to the scan size: float64 cross products of distinct collinear
+    # points are ~1e-16·size², well below this threshold.
+    degenerate = repeated | (area2 <= 1e-14 * scale * scale)
+    unique_mask = _first_occurrence(np.sort(f, axis=1))
+    duplicate = ~unique_mask & ~degenerate
+    keep = unique_mask & ~degenerate
+    if degenerate.any() or duplicate.any():
+        log.info(
+            "%s: dropped %d degenerate and %d duplicate triangles (of %d)",
+            where, int(degenerate.sum()), int(duplicate.sum()), len(f),
+        )
+    return f[keep]
+
+
+def _keep_main_components(
+    v: np.ndarray, f: np.ndarray, where: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = len(v)
+    rows = np.repeat(np.arange(len(f)), 3)
+    incidence = sp.csr_matrix((np.ones(len(rows)), (rows, f.reshape(-1))), shape=(len(f), n))
+    # Vertices connected through shared triangles: components of the vertex graph.
+    adjacency = incidence.T @ incidence
+    n_comp, labels = connected_components(adjacency, directed=False)
+    used = np.zeros(n, dtype=bool)
+    used[f.reshape(-1)] = True
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    comp_area = np.bincount(labels[f[:, 0]], weights=area, minlength=n_comp)
+    main = int(np.argmax(comp_area))
+    lo, hi = v[labels == main].min(0), v[labels == main].max(0)
+    comp_centre = np.stack(
+        [np.bincount(labels, weights=v[:, k], minlength=n_comp) for k in range(3)], 1
+    ) / np.maximum(np.bincount(labels, minlength=n_comp), 1)[:, None]
+    inside = np.all((comp_centre >= lo) & (comp_centre <= hi), axis=1)
+    # Large pieces are kept anywhere (e.g. a separately meshed torso); small ones only when
+    # they sit inside the main piece's box (eyeballs, teeth) and are not scanner specks.
+    keep_comp = (comp_area >= KEEP_COMPONENT_FRACTION * comp_area.max()) | (
+        inside & (comp_area >= KEEP_INSIDE_FRACTION * comp_area.max())
+    )
+    keep_v = used & keep_comp[labels]
+    n_unused = int((~used).sum())
+    dropped_comp = int(np.count_nonzero((comp_area > 0) & ~keep_comp))
+    if dropped_comp or n_unused:
+        log.info(
+            "%s: kept %d of %d connected pieces (%.1f%% of the area); dropped %d small pieces "
+            "(%d triangles) and %d unreferenced vertices",
+            where, int(keep_comp.sum()), int(np.count_nonzero(comp_area > 0)),
+            100.0 * comp_area[keep_comp].sum() / comp_area.sum(), dropped_comp,
+            int((~keep_comp[labels[f[:, 0]]]).sum()), n_unused,
+        )
+    if keep_v.all():
+        return v, f, np.arange(n, dtype=np.int64)
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[keep_v] = np.arange(int(keep_v.sum()))
+    keep_f = keep_comp[labels[f[:, 0]]]
+    return v[keep_v], remap[f[keep_f]], np.flatnonzero(keep_v).astype(np.int64)
+
+
+def _orient_outwards(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
+    """Flip all triangles when the area-weighted normals point towards the centroid.
+
+    Scanner meshes are consistently wound but not always outwards; an open face surface or a
+    closed head both have their outward normals pointing away from the centroid on average.
+    """
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    centre = v.mean(0)
+    flux = float(np.einsum("ij,ij->", cross, (a + b + c) / 3.0 - centre))
+    if flux < 0:
+        log.info("%s: triangles were wound inwards; flipped them", where)
+        return f[:, ::-1].copy()
+    return f
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals of a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+
+    Returns
+    -------
+    (V, 3) float64
+        Unit normals; isolated vertices get ``(0, 0, 1)``.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):  # three corners, not a loop over faces
+        np.add.at(n, f[:, k], cross)
+    return _normalise(n)
+
+
+def _normalise(n: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(n, axis=1)
+    out = np.empty_like(n)
+    ok = norm > 0
+    out[ok] = n[ok] / norm[ok, None]
+    out[~ok] = (0.0, 0.0, 1.0)
+    return out
+
+
+def estimate_point_normals(
+    points: np.ndarray, *, k: int = 16, viewpoint: np.ndarray | None = None
+) -> np.ndarray:
+    """Unit normals of a point cloud by PCA of the ``k`` nearest neighbours.
+
+    Parameters
+    ----------
+    points : (V, 3) float
+    k : int
+        Neighbours per point (including itself).
+    viewpoint : (3,) float, optional
+        Normals are flipped to face it. Default: oriented away from the centroid, which is
+        outwards for a head or an open face scan.
+
+    Returns
+    -------
+    (V, 3) float64
+    """
+    p = np.asarray(points, dtype=np.float64)
+    k = int(min(max(k, 3), len(p)))
+    _, idx = cKDTree(p).query(p, k=k, workers=-1)
+    nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    if viewpoint is not None:
+        flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - p) < 0
+    else:
+        flip = np.einsum("ij,ij->i", normals, p - p.mean(0)) < 0
+    normals[flip] *= -1.0
+    return _normalise(normals)
+
+
+def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16) -> np.ndarray:
+    """Points at the rim of a sampled surface: their neighbours lie mostly on one side.
+
+    Parameters
+    ----------
+    points : (V, 3) float
+    normals : (V, 3) float
+    k : int
+        Neighbours used.
+
+    Returns
+    -------
+    (V,) bool
+    """
+    p = np.asarray(points, dtype=np.float64)
+    k = int(min(max(k, 4), len(p)))
+    dist, idx = cKDTree(p).query(p, k=k, workers=-1)
+    offset = p[idx].mean(axis=1) - p
+    offset -= np.einsum("ij,ij->i", offset, normals)[:, None] * normals
+    radius = dist[:, -1]
+    # Inside a uniformly sampled disc the neighbour centroid is ~0; at a straight rim it is
+    # 4/(3π) ≈ 0.42 of the neighbourhood radius. 0.25 separates the two with margin for noise.
+    return np.linalg.norm(offset, axis=1) > 0.25 * np.maximum(radius, 1e-12)
+
+
+def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Vertices on an edge used by exactly one triangle (borders and holes).
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    (n_vertices,) bool
+    """
+    edges = boundary_edges(faces)
+    mask = np.zeros(n_vertices, dtype=bool)
+    mask[edges.reshape(-1)] = True
+    return mask
+
+
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """(B, 2) int64 edges used by exactly one triangle."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.sort(f[:, [[1, 2], [2, 0], [0, 1]]].reshape(-1, 2), axis=1)
+    counts = edge_use_counts(e)
+    return e[counts == 1]
+
+
+def edge_use_counts(edges: np.ndarray) -> np.ndarray:
+    """(E,) how often each row of sorted ``edges`` (E, 2) occurs among all rows."""
+    e = np.asarray(edges, dtype=np.int64)
+    if len(e) == 0:
+        return np.zeros(0, dtype=np.int64)
+    # 1-D keys: np.unique(axis=0) is ~15x slower. Safe for up to ~3e9 vertices.
+    key = e[:, 0] * (int(e.max()) + 1) + e[:, 1]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    return counts[inverse.reshape(-1)]
+
+
+def _first_occurrence(rows: np.ndarray) -> np.ndarray:
+    """(R,) bool: the row is the first of its identical rows."""
+    order = np.lexsort(rows.T[::-1])
+    sorted_rows = rows[order]
+    new = np.ones(len(rows), dtype=bool)
+    new[1:] = np.any(sorted_rows[1:] != sorted_rows[:-1], axis=1)
+    # lexsort is stable, so the first of each run is the earliest occurrence.
+    mask = np.zeros(len(rows), dtype=bool)
+    mask[order[new]] = True
+    return mask

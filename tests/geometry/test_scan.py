@@ -1,0 +1,185 @@
+"""Scan loading, validation, cleaning and unit handling."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import trimesh
+
+from facefit.errors import FileFormatError, InvalidInputError
+from facefit.geometry.scan import (
+    Scan,
+    boundary_vertex_mask,
+    estimate_point_normals,
+    infer_units,
+    load_scan,
+)
+
+
+def head_mesh(radius_mm: float = 90.0) -> trimesh.Trimesh:
+    """A head-sized open surface: the front half of a sphere (outward normals)."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=radius_mm)
+    keep = sphere.triangles_center[:, 2] > 0
+    return trimesh.Trimesh(sphere.vertices, sphere.faces[keep], process=False)
+
+
+def test_infer_units_picks_head_size():
+    assert infer_units(0.22) == "m"
+    assert infer_units(22.0) == "cm"
+    assert infer_units(220.0) == "mm"
+    assert infer_units(120.0) == "mm"  # a face-only scan
+    assert infer_units(0.6) == "m"  # head and shoulders
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".stl", ".off", ".glb"])
+@pytest.mark.parametrize(("unit", "factor"), [("mm", 1.0), ("m", 1e-3)])
+def test_load_mesh_formats_and_units(tmp_path, suffix, unit, factor, caplog):
+    mesh = head_mesh()
+    scaled = trimesh.Trimesh(mesh.vertices * factor, mesh.faces, process=False)
+    path = tmp_path / f"head{suffix}"
+    scaled.export(path)
+    with caplog.at_level(logging.INFO, logger="facefit.geometry.scan"):
+        scan = load_scan(path)
+    assert scan.units == unit
+    assert scan.to_mm == pytest.approx(1.0 / factor)
+    assert "assuming units" in caplog.text
+    assert not scan.is_point_cloud
+    used = np.unique(mesh.faces)
+    assert len(scan.vertices) == len(used)  # unreferenced sphere vertices removed
+    # Same geometry in mm (float32 in STL/GLB: ~1e-5 relative).
+    assert np.ptp(scan.vertices, axis=0).max() == pytest.approx(180.0, rel=1e-3)
+    assert len(scan.faces) == len(mesh.faces)
+    # Outward normals on a sphere are radial.
+    radial = scan.vertices / np.linalg.norm(scan.vertices, axis=1, keepdims=True)
+    assert np.median(np.einsum("ij,ij->i", radial, scan.normals)) > 0.99
+    assert scan.boundary_vertices.any() and not scan.boundary_vertices.all()
+    assert len(scan.source_indices) == len(scan.vertices)
+
+
+def test_ply_keeps_vertex_order(tmp_path):
+    mesh = head_mesh()
+    used = np.unique(mesh.faces)
+    compact = trimesh.Trimesh(mesh.vertices[used], np.searchsorted(used, mesh.faces),
+                              process=False)
+    path = tmp_path / "a.ply"
+    compact.export(path)
+    scan = load_scan(path, units="mm")
+    np.testing.assert_allclose(scan.vertices, compact.vertices, atol=1e-4)
+    np.testing.assert_array_equal(scan.faces, compact.faces)
+
+
+def test_point_clouds_xyz_and_ply(tmp_path):
+    mesh = head_mesh()
+    pts = np.unique(mesh.faces)
+    cloud = mesh.vertices[pts]
+    xyz = tmp_path / "c.xyz"
+    np.savetxt(xyz, cloud / 10.0)  # centimetres
+    scan = load_scan(xyz)
+    assert scan.is_point_cloud and scan.units == "cm"
+    assert scan.faces.shape == (0, 3)
+    radial = scan.vertices / np.linalg.norm(scan.vertices, axis=1, keepdims=True)
+    # PCA normals on a 5 mm-spaced sphere sampling: within a few degrees of radial.
+    assert np.median(np.abs(np.einsum("ij,ij->i", radial, scan.normals))) > 0.98
+    # Oriented outwards (away from the centroid) for nearly all points.
+    assert np.mean(np.einsum("ij,ij->i", radial, scan.normals) > 0) > 0.95
+    # The rim of the hemisphere is detected as a border, the pole is not.
+    rim = np.abs(scan.vertices[:, 2]) < 5
+    pole = scan.vertices[:, 2] > 80
+    assert scan.boundary_vertices[rim].mean() > 0.5
+    assert not scan.boundary_vertices[pole].any()
+    ply = tmp_path / "c.ply"
+    trimesh.PointCloud(cloud).export(ply)
+    scan2 = load_scan(ply, units="mm")
+    assert scan2.is_point_cloud and len(scan2.vertices) == len(cloud)
+
+
+def test_wrong_explicit_unit_warns(tmp_path, caplog):
+    path = tmp_path / "h.ply"
+    head_mesh().export(path)
+    with caplog.at_level(logging.WARNING, logger="facefit.geometry.scan"):
+        scan = load_scan(path, units="m")
+    assert scan.units == "m"  # obeyed, but flagged
+    assert "implausible" in caplog.text and "'mm'" in caplog.text
+
+
+def test_cleaning_drops_degenerate_duplicate_and_junk(caplog):
+    mesh = head_mesh()
+    v = mesh.vertices.copy()
+    f = mesh.faces.copy()
+    n = len(v)
+    # A speck far away (junk), a duplicate triangle, a zero-area triangle.
+    speck = np.array([[500.0, 0, 0], [501.0, 0, 0], [500.0, 1.0, 0]])
+    v = np.vstack([v, speck])
+    f = np.vstack([f, [[n, n + 1, n + 2]], f[:1], f[:1, ::-1], [[f[0, 0], f[0, 0], f[0, 1]]]])
+    with caplog.at_level(logging.INFO, logger="facefit.geometry.scan"):
+        scan = Scan.from_arrays(v, f)
+    assert len(scan.faces) == len(mesh.faces)
+    assert scan.vertices[:, 0].max() < 100  # speck gone
+    assert "1 degenerate and 2 duplicate" in caplog.text
+    assert "dropped 1 small pieces" in caplog.text
+
+
+def test_small_piece_inside_is_kept():
+    mesh = head_mesh()
+    v, f = mesh.vertices, mesh.faces
+    eye = trimesh.creation.icosphere(subdivisions=2, radius=12.0)
+    ev = eye.vertices + [30.0, 30.0, 60.0]
+    scan = Scan.from_arrays(np.vstack([v, ev]), np.vstack([f, eye.faces + len(v)]))
+    # The eyeball-like piece sits inside the head's box and has ~1% of its area: kept.
+    assert len(scan.faces) == len(f) + len(eye.faces)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("", "empty"),
+        ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n", "parse"),
+    ],
+)
+def test_unreadable_files(tmp_path, content, message):
+    path = tmp_path / "bad.ply"
+    path.write_text(content)
+    with pytest.raises(FileFormatError, match=message) as err:
+        load_scan(path)
+    assert "bad.ply" in str(err.value)
+
+
+def test_missing_and_unsupported(tmp_path):
+    with pytest.raises(FileFormatError, match="not found"):
+        load_scan(tmp_path / "nope.ply")
+    other = tmp_path / "x.abc"
+    other.write_text("1 2 3")
+    with pytest.raises(FileFormatError, match="unsupported"):
+        load_scan(other)
+    with pytest.raises(InvalidInputError):
+        load_scan(other, units="inch")
+
+
+def test_nan_and_out_of_range_rejected(tmp_path):
+    mesh = head_mesh()
+    v = mesh.vertices.copy()
+    v[3] = np.nan
+    with pytest.raises(FileFormatError, match="NaN"):
+        Scan.from_arrays(v, mesh.faces)
+    f = mesh.faces.copy()
+    f[0, 0] = len(v) + 5
+    with pytest.raises(FileFormatError, match="out of range"):
+        Scan.from_arrays(mesh.vertices, f)
+    path = tmp_path / "n.xyz"
+    path.write_text("1 2 3\nnan 1 2\n" + "0 0 0\n" * 20)
+    with pytest.raises(FileFormatError, match="n.xyz"):
+        load_scan(path)
+    with pytest.raises(FileFormatError, match="zero extent"):
+        Scan.from_arrays(np.zeros((20, 3)))
+
+
+def test_boundary_mask_and_normals_helpers():
+    # Two triangles forming a square: all four vertices are on the border.
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    assert boundary_vertex_mask(faces, 5).tolist() == [True, True, True, True, False]
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(0, 100, (400, 2)), np.zeros(400)]
+    normals = estimate_point_normals(plane, viewpoint=np.array([50.0, 50.0, -100.0]))
+    np.testing.assert_allclose(normals, np.tile([0, 0, -1.0], (400, 1)), atol=1e-9)

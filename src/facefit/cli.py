@@ -15,6 +15,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
+from rich.markup import escape
 from rich.table import Table
 
 from facefit.errors import FacefitError
@@ -92,7 +93,8 @@ def info_command(
     table.add_row("expression components", str(m.n_expression))
     table.add_row("expressions", ", ".join(m.expression_names) or "-")
     for name, ids in m.landmarks.items():
-        table.add_row(f"landmarks[{name}]", f"{int((ids >= 0).sum())} of {len(ids)} defined")
+        table.add_row(escape(f"landmarks[{name}]"),
+                      f"{int((ids >= 0).sum())} of {len(ids)} defined")
     table.add_row("regions", ", ".join(f"{k} ({len(v)})" for k, v in m.regions.items()) or "-")
     for key in ("source", "license"):
         if key in m.metadata:
@@ -168,6 +170,91 @@ def animate_command(
         "expressions")
     if mapped.unmapped:
         say(f"unmapped columns (ignored): {', '.join(mapped.unmapped)}")
+
+
+class _Progress:
+    """A rich progress bar per fitting stage, fed by the ``progress`` callback."""
+
+    def __init__(self):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+        self.bar = Progress("[progress.description]{task.description}", BarColumn(),
+                            MofNCompleteColumn(), TimeElapsedColumn(), console=console,
+                            transient=False)
+        self.tasks: dict[str, int] = {}
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.bar.__exit__(*exc)
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if stage not in self.tasks:
+            self.tasks[stage] = self.bar.add_task(stage, total=total)
+        self.bar.update(self.tasks[stage], completed=done)
+
+
+def _landmark_list(landmarks: list[Path] | None, n_scans: int) -> list | None:
+    if not landmarks:
+        return None
+    if len(landmarks) != n_scans:
+        raise FacefitError(f"got {len(landmarks)} --landmarks file(s) for {n_scans} scan(s); "
+                           f"give one per scan, in scan order")
+    return [str(p) for p in landmarks]
+
+
+def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path] | None,
+                        units: str, out_dir: Path, **options) -> Path:
+    """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``)."""
+    from facefit.fitting.outputs import check_output_folder, write_personalization
+    from facefit.fitting.personalize import personalize
+    from facefit.models import load_model
+
+    check_output_folder(out_dir, marker="report.json")
+    model = load_model(model_name)
+    console.print(f"model [bold]{escape(model.name)}[/]: {model.n_vertices:,} vertices, "
+                  f"{model.n_identity} identity / {model.n_expression} expression components")
+    with _Progress() as progress:
+        result = personalize(model, [str(s) for s in scans],
+                             _landmark_list(landmarks, len(scans)), units=units,
+                             progress=progress, **options)
+    write_personalization(result, out_dir)
+    table = Table("scan", "generic RMS (mm)", "personalised RMS (mm)", "personalised median",
+                  title="fit → scan distance")
+    for fit in result.fits:
+        g = fit.metrics["generic"]["fit_to_scan"]
+        p = fit.metrics["personalized"]["fit_to_scan"]
+        table.add_row(escape(fit.name), f"{g['rms']:.3f}", f"{p['rms']:.3f}",
+                      f"{p['median']:.3f}")
+    out.print(table)
+    total = sum(result.timings.values())
+    out.print(f"personalised model: {out_dir / 'personalized.npz'}\n"
+              f"identity fit:       {out_dir / 'identity.npz'}\n"
+              f"fitted meshes:      {out_dir / 'fits'}\n"
+              f"report:             {out_dir / 'report.html'} (and report.json)\n"
+              f"time: {total:.1f} s")
+    return out_dir
+
+
+@app.command("personalize")
+@handle_errors
+def personalize_command(
+    scans: Annotated[list[Path], typer.Argument(help="Scans of one person (PLY, OBJ, STL, "
+                                                     "OFF, GLB, XYZ).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")],
+    model: Annotated[str, typer.Option(help="Built-in model name or model file.")] = "default",
+    landmarks: Annotated[list[Path] | None, typer.Option(
+        help="Landmark file per scan, in scan order (68 iBUG or inner 51 rows; "
+             ".txt/.npy/.pp).")] = None,
+    units: Annotated[str, typer.Option(help="Scan units: auto, mm, cm or m.")] = "auto",
+    subdivide: Annotated[int, typer.Option(help="Subdivision levels for pass 2.")] = 1,
+    verbose: Verbose = False,
+) -> None:
+    """Personalise a model to scans of one person (the paper's two-pass fit)."""
+    _setup_logging(verbose)
+    run_personalization(model, scans, landmarks, units, output, subdivide=subdivide)
 
 
 def main() -> None:  # pragma: no cover - console-script entry point

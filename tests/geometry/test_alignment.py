@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from facefit.errors import FileFormatError, InvalidInputError
+from facefit.errors import FileFormatError, FittingError, InvalidInputError
 from facefit.geometry.alignment import (
     align_automatically,
     align_from_landmarks,
@@ -129,7 +129,7 @@ def test_icp_similarity_recovers_pose_and_scale():
     # iterations to ~1e-3 mm; point-to-point creeps along the surface (linear convergence).
     near = Similarity(1.05, Rotation.from_rotvec([0.03, -0.03, 0.0]).as_matrix() @ truth.rotation,
                       truth.translation + [2.0, -2.0, 1.0])
-    for p2p, start, iterations, tol in ((True, init, 30, 0.01), (False, near, 150, 0.5)):
+    for p2p, start, iterations, tol in ((True, init, 30, 0.01), (False, near, 400, 0.5)):
         res = icp_similarity(source[::3], target, start, source_normals=normals[::3],
                              point_to_plane=p2p, iterations=iterations, trim=0.9)
         err = np.linalg.norm(res.transform.apply(source) - v, axis=1)
@@ -146,8 +146,14 @@ def test_icp_rejects_borders_and_bad_normals():
     extra = np.c_[np.zeros(50), np.zeros(50), -np.linspace(100, 150, 50)]
     source = np.vstack([v[::4], extra])
     res = icp_similarity(source, target, Similarity.identity(), trim=1.0, iterations=3)
-    assert res.inlier_fraction == pytest.approx(len(v[::4]) / len(source), abs=0.02)
+    # Surface points that are themselves border vertices are rejected too.
+    interior = (~target.boundary_vertices[::4]).sum()
+    assert res.inlier_fraction == pytest.approx(interior / len(source), abs=1e-9)
     assert res.rms < 1e-6
+    # Flipped source normals disagree with every match: nothing usable is left.
+    flipped = -vertex_normals(v, f)[::4]
+    with pytest.raises(FittingError):
+        icp_similarity(v[::4], target, Similarity.identity(), source_normals=flipped)
     with pytest.raises(InvalidInputError):
         icp_similarity(source, target, Similarity.identity(), trim=0.0)
 

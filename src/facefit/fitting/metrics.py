@@ -23,6 +23,28 @@ def points_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     return ClosestPoints(vertices, faces).query(points).distance
 
 
+def fit_to_scan_distances(scan_index: ClosestPoints, fit_vertices: np.ndarray,
+                          fit_mask: np.ndarray) -> np.ndarray:
+    """Distance ``(N,)`` (mm) from each fit vertex to the scan; NaN where not comparable.
+
+    A vertex is not comparable when it is masked (``fit_mask`` False) or when its closest
+    scan point lies on a scan border or hole (the scan has no data there).
+
+    Parameters
+    ----------
+    scan_index : ClosestPoints
+        The scan's index (scan frame, mm).
+    fit_vertices : (N, 3)
+        The fitted mesh in the scan frame (mm).
+    fit_mask : (N,) bool
+    """
+    out = np.full(len(fit_vertices), np.nan)
+    ids = np.flatnonzero(fit_mask)
+    result = scan_index.query(fit_vertices[ids])
+    out[ids] = np.where(result.on_boundary, np.nan, result.distance)
+    return out
+
+
 def surface_distance_stats(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.ndarray,
                            fit_mask: np.ndarray, *, scan_index: ClosestPoints | None = None
                            ) -> dict[str, dict[str, float]]:
@@ -45,13 +67,20 @@ def surface_distance_stats(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.n
     dict
         ``"scan_to_fit"``: from scan vertices whose closest fit point is not on the fit's
         border (scan parts the model does not cover, hair or shoulders, are left out);
-        ``"fit_to_scan"``: from unmasked fit vertices whose closest scan point is not on a
-        scan border or hole.
+        ``"fit_to_scan"``: see :func:`fit_to_scan_distances`.
     """
-    fit_index = ClosestPoints(fit_vertices, fit_faces)
-    to_fit = fit_index.query(scan.vertices)
-    scan_side = to_fit.distance[~to_fit.on_boundary]
     scan_index = scan_index or ClosestPoints.from_scan(scan)
-    to_scan = scan_index.query(fit_vertices[fit_mask])
-    fit_side = to_scan.distance[~to_scan.on_boundary]
-    return {"scan_to_fit": distance_summary(scan_side), "fit_to_scan": distance_summary(fit_side)}
+    return {"scan_to_fit": distance_summary(scan_to_fit_distances(scan, fit_vertices, fit_faces)),
+            "fit_to_scan": distance_summary(fit_to_scan_distances(scan_index, fit_vertices,
+                                                                  fit_mask))}
+
+
+def scan_to_fit_distances(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.ndarray
+                          ) -> np.ndarray:
+    """Distances ``(M,)`` (mm) from scan vertices to the fit, where the fit covers them.
+
+    Scan vertices whose closest fit point lies on the fit's border (hair, shoulders, parts
+    the model does not cover) are left out.
+    """
+    to_fit = ClosestPoints(fit_vertices, fit_faces).query(scan.vertices)
+    return to_fit.distance[~to_fit.on_boundary]

@@ -27,7 +27,11 @@ from facefit._threads import single_threaded_blas
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import Correspondences, find_correspondences
 from facefit.fitting.energies import charbonnier_weights, detail_operator
-from facefit.fitting.metrics import surface_distance_stats
+from facefit.fitting.metrics import (
+    distance_summary,
+    fit_to_scan_distances,
+    scan_to_fit_distances,
+)
 from facefit.fitting.solver import (
     CoefficientBounds,
     Jacobians,
@@ -138,8 +142,11 @@ class ScanFit:
         Pass-1 fit ``M(θ₁, ψ_k¹)``, model frame, on the input model's mesh.
     personalized_vertices : (N', 3)
         Pass-2 fit ``M(θ, ψ_k) + U*``, model frame, on the (possibly subdivided) mesh.
+    generic_errors, personalized_errors : (N,), (N',)
+        Per fit vertex, the distance to the scan (mm); NaN where masked or off the scan.
     metrics : dict
-        ``{"generic": {...}, "personalized": {...}}`` distance statistics (mm).
+        ``{"generic": {...}, "personalized": {...}}``, each with ``"fit_to_scan"`` and
+        ``"scan_to_fit"`` distance statistics (mm).
     """
 
     name: str
@@ -150,6 +157,8 @@ class ScanFit:
     generic_expression: np.ndarray
     generic_vertices: np.ndarray
     personalized_vertices: np.ndarray
+    generic_errors: np.ndarray | None = None
+    personalized_errors: np.ndarray | None = None
     metrics: dict = dataclasses.field(default_factory=dict)
 
     def to_scan_units(self, vertices: np.ndarray, pose: Similarity | None = None) -> np.ndarray:
@@ -477,14 +486,17 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         p_vertices = fine.instance(identity, state.expression) + offsets
         fit = ScanFit(state.name, state.scan, state.pose, state.expression.copy(), g_pose,
                       g_expr, g_vertices, p_vertices)
-        fit.metrics = {
-            "generic": surface_distance_stats(state.scan, g_pose.apply(g_vertices),
-                                              model.faces, fitter.candidates,
-                                              scan_index=state.index),
-            "personalized": surface_distance_stats(state.scan, state.pose.apply(p_vertices),
-                                                   fine.faces, fitter2.candidates,
-                                                   scan_index=state.index),
-        }
+        for label, pose, vertices, faces, mask in (
+                ("generic", g_pose, g_vertices, model.faces, fitter.candidates),
+                ("personalized", state.pose, p_vertices, fine.faces, fitter2.candidates)):
+            in_scan = pose.apply(vertices)
+            errors = fit_to_scan_distances(state.index, in_scan, mask)
+            setattr(fit, f"{label}_errors", errors)
+            fit.metrics[label] = {
+                "fit_to_scan": distance_summary(errors),
+                "scan_to_fit": distance_summary(scan_to_fit_distances(state.scan, in_scan,
+                                                                      faces)),
+            }
         fits.append(fit)
     timings["metrics"] = time.perf_counter() - t0
     return PersonalizationResult(

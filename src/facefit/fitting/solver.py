@@ -387,7 +387,6 @@ def _factor(matrix: sp.spmatrix):
 
 def offset_system(terms: list[ScanTerms], operator: sp.csr_matrix, offset_weight: float):
     """The ``u``-block ``A = Σ_k (W_k + Lᵀ Ω_k L) + μ I`` ``(N, N)`` and its solver."""
-    n = operator.shape[0]
     weights = sum(t.weights for t in terms) + offset_weight
     # Σ_k Lᵀ Ω_k L as one product of the stacked √Ω_k L.
     stacked = sp.vstack([sp.diags(np.sqrt(t.regularizer_weights)) @ operator for t in terms])

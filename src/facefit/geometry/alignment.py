@@ -164,6 +164,8 @@ def align_from_landmarks(
     with_scale: bool = True,
     outlier_factor: float = 3.0,
     iterations: int = 3,
+    model_basis: np.ndarray | None = None,
+    landmark_noise_mm: float = 2.0,
 ) -> Similarity:
     """Similarity mapping the scan frame onto the model frame from landmarks.
 
@@ -188,6 +190,13 @@ def align_from_landmarks(
         Residual / median residual above which a landmark is dropped.
     iterations : int
         Re-weighting rounds.
+    model_basis : (N, 3, K) float, optional
+        Shape modes with standard-normal coefficients (mm per unit). When given, the model
+        landmarks are those of the mean plus the modes fitted jointly (ridge prior), so the
+        pose is that of the person's own instance, and the transform is rigid (both frames
+        are in mm; size is in the modes).
+    landmark_noise_mm : float
+        Landmark placement noise weighing the data against the mode prior.
 
     Returns
     -------
@@ -213,6 +222,13 @@ def align_from_landmarks(
         raise InvalidInputError("weights must be (68,) and non-negative")
     src, dst, base = lm[valid], mv[vid[valid]], base[rows][valid]
     keep = base > 0
+    if model_basis is not None:
+        basis = np.asarray(model_basis, dtype=np.float64)
+        if basis.ndim != 3 or basis.shape[:2] != (len(mv), 3):
+            raise InvalidInputError(f"model_basis must be ({len(mv)}, 3, K), got {basis.shape}")
+        return _landmarks_with_shape(
+            src, dst, basis[vid[valid]], base * keep, noise_mm=landmark_noise_mm
+        )
     transform = umeyama(src, dst, base * keep, with_scale=with_scale)
     for _ in range(iterations):
         res = np.linalg.norm(transform.apply(src) - dst, axis=1)
@@ -222,6 +238,37 @@ def align_from_landmarks(
             break
         keep = new
         transform = umeyama(src, dst, base * keep, with_scale=with_scale)
+    return transform
+
+
+def _landmarks_with_shape(
+    src: np.ndarray,
+    dst: np.ndarray,
+    basis: np.ndarray,
+    weights: np.ndarray,
+    *,
+    noise_mm: float,
+    iterations: int = 20,
+) -> Similarity:
+    """Rigid scan → model transform with the model landmarks reshaped by ridge-fitted modes.
+
+    Alternates a weighted rigid Umeyama fit onto ``dst + B c`` and the linear solve of
+    ``min Σ w ‖T(src) − (dst + B c)‖² / noise² + ‖c‖²``; both steps lower the same energy.
+    """
+    k = basis.shape[2]
+    a = basis.reshape(-1, k)  # (3L, K)
+    wr = np.repeat(weights / weights.max(), 3) / noise_mm**2
+    lhs = a.T @ (a * wr[:, None]) + np.eye(k)
+    coeff = np.zeros(k)
+    transform = umeyama(src, dst, weights, with_scale=False)
+    for _ in range(iterations):
+        target = dst + basis @ coeff
+        transform = umeyama(src, target, weights, with_scale=False)
+        rhs = a.T @ (wr * (transform.apply(src) - dst).reshape(-1))
+        new = np.linalg.solve(lhs, rhs)
+        if np.max(np.abs(new - coeff)) < 1e-6:
+            break
+        coeff = new
     return transform
 
 
@@ -460,14 +507,14 @@ def align_automatically(
     index: ClosestPoints | None = None,
     scale_bounds: tuple[float, float] = (0.7, 1.45),
     n_coarse: int = 400,
-    n_fine: int = 1200,
+    n_fine: int = 2000,
     n_search: int = 80,
     n_hypotheses: int = 8,
     keep_best: int = 2,
     coarse_trim: float = 0.7,
     fine_trim: float = 0.6,
     model_basis: np.ndarray | None = None,
-    shape_rounds: int = 3,
+    shape_rounds: int = 4,
     shape_noise_mm: float = 1.0,
     truncation_mm: float = 5.0,
     seed: int = 0,

@@ -1,0 +1,171 @@
+"""Write a personalisation result as the documented output folder.
+
+``OUT/`` holds:
+
+- ``personalized.npz``: the personalised model (native format, ``load_model``-able);
+- ``identity.npz``: the pass-1 identity fit without ``U*``;
+- ``fits/<scan stem>.generic.ply`` and ``fits/<scan stem>.personalized.ply``: the fitted
+  meshes of both passes in **that scan's own frame and units**, to overlay on the scan;
+- ``report.json``: per scan, scan→fit and fit→scan distances (RMS/median/p95, mm) of both
+  passes, poses, main expression weights, iterations and timings;
+- ``report.html``: the same with error heat maps (generic vs personalised) per scan.
+
+The folder is assembled under a temporary name and renamed at the end, so a failure
+leaves no half-written output.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from facefit._atomic import atomic_path
+from facefit.errors import FacefitError
+from facefit.fitting.personalize import PersonalizationResult, ScanFit
+from facefit.fitting.report import ReportSection, error_heatmap, write_html_report
+from facefit.models.native import save_native
+
+log = logging.getLogger(__name__)
+
+#: Colour-scale maximum of the error heat maps (mm).
+HEATMAP_MAX_MM = 2.0
+
+
+def check_output_folder(path: str | PathLike, *, marker: str) -> Path:
+    """Refuse to replace a non-empty folder that is not an earlier facefit output.
+
+    ``marker`` is a file every facefit output folder of this kind has (``report.json``).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise FacefitError(f"{path}: exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not (path / marker).exists():
+        raise FacefitError(f"{path}: folder is not empty and holds no facefit output "
+                           f"({marker}); choose another -o folder")
+    return path
+
+
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Binary PLY (or any trimesh format by suffix) of ``(V, 3)`` vertices and ``(F, 3)`` faces."""
+    trimesh.Trimesh(vertices, faces, process=False).export(path)
+
+
+def unique_stems(fits: list[ScanFit]) -> list[str]:
+    """File stems per scan, suffixed ``_2``, ``_3``... where two scans share a name."""
+    seen: dict[str, int] = {}
+    stems = []
+    for fit in fits:
+        count = seen.get(fit.name, 0) + 1
+        seen[fit.name] = count
+        stems.append(fit.name if count == 1 else f"{fit.name}_{count}")
+    return stems
+
+
+def _top_expressions(names: list[str], weights: np.ndarray, count: int = 6) -> dict:
+    order = np.argsort(-np.abs(weights))[:count]
+    return {names[i]: round(float(weights[i]), 4) for i in order if abs(weights[i]) > 1e-3}
+
+
+def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
+    """The content of ``report.json``."""
+    model = result.model
+    scans = []
+    for fit, stem in zip(result.fits, stems, strict=True):
+        scans.append({
+            "name": fit.name,
+            "path": str(fit.scan.path) if fit.scan.path else None,
+            "units": fit.scan.units,
+            "scan_vertices": fit.scan.n_vertices,
+            "generic": fit.metrics["generic"],
+            "personalized": fit.metrics["personalized"],
+            "pose_model_to_scan_mm": {
+                "scale": fit.pose.scale, "rotation": fit.pose.rotation.tolist(),
+                "translation": fit.pose.translation.tolist()},
+            "expression": _top_expressions(model.expression_names, fit.expression),
+            "files": {"generic": f"fits/{stem}.generic.ply",
+                      "personalized": f"fits/{stem}.personalized.ply"},
+        })
+    offsets = np.linalg.norm(result.offsets, axis=1)
+    return {
+        "facefit_report": 1,
+        "model": {"name": result.identity_model.metadata.get("identity_fit_of"),
+                  "vertices": result.identity_model.n_vertices,
+                  "personalized_vertices": model.n_vertices,
+                  "identity_components": model.n_identity,
+                  "expressions": model.n_expression},
+        "offsets_mm": {"rms": float(np.sqrt(np.mean(offsets**2))),
+                       "max": float(offsets.max())},
+        "iterations": {"pass1": result.options.pass1_iterations,
+                       "pass2": result.options.pass2_iterations},
+        "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
+        "options": {k: list(v) if isinstance(v, tuple) else v
+                    for k, v in vars(result.options).items()},
+        "scans": scans,
+        "history": result.history,
+    }
+
+
+def _html_sections(result: PersonalizationResult) -> tuple[list[dict], list[ReportSection]]:
+    summary, sections = [], []
+    for fit in result.fits:
+        g = fit.metrics["generic"]["fit_to_scan"]
+        p = fit.metrics["personalized"]["fit_to_scan"]
+        summary.append({"scan": fit.name, "generic RMS (mm)": g["rms"],
+                        "personalised RMS (mm)": p["rms"],
+                        "generic median (mm)": g["median"],
+                        "personalised median (mm)": p["median"],
+                        "personalised p95 (mm)": p["p95"]})
+        metrics = {f"{label} {direction.replace('_', ' ')}": values
+                   for label in ("generic", "personalized")
+                   for direction, values in fit.metrics[label].items()}
+        images = [
+            error_heatmap(fit.generic_vertices, result.identity_model.faces, fit.generic_errors,
+                          vmax_mm=HEATMAP_MAX_MM, title=f"{fit.name}: generic (pass 1)"),
+            error_heatmap(fit.personalized_vertices, result.model.faces,
+                          fit.personalized_errors, vmax_mm=HEATMAP_MAX_MM,
+                          title=f"{fit.name}: personalised (pass 2)"),
+        ]
+        top = ", ".join(f"{k} {v:.2f}" for k, v in
+                        _top_expressions(result.model.expression_names, fit.expression).items())
+        sections.append(ReportSection(title=fit.name, metrics=metrics, images=images,
+                                      notes=f"Main expression weights: {top or 'neutral'}."))
+    return summary, sections
+
+
+def write_personalization(result: PersonalizationResult, out_dir: str | PathLike) -> Path:
+    """Write ``result`` as the output folder described in the module docstring.
+
+    Returns
+    -------
+    Path
+        The folder written.
+    """
+    out_dir = check_output_folder(out_dir, marker="report.json")
+    stems = unique_stems(result.fits)
+    with atomic_path(out_dir) as tmp:
+        (tmp / "fits").mkdir(parents=True)
+        # float32 keeps the files at half the size; 1e-5 mm is far below any fit error
+        save_native(result.model, tmp / "personalized.npz", dtype=np.float32)
+        save_native(result.identity_model, tmp / "identity.npz", dtype=np.float32)
+        for fit, stem in zip(result.fits, stems, strict=True):
+            write_mesh(tmp / "fits" / f"{stem}.generic.ply",
+                       fit.to_scan_units(fit.generic_vertices, fit.generic_pose),
+                       result.identity_model.faces)
+            write_mesh(tmp / "fits" / f"{stem}.personalized.ply",
+                       fit.to_scan_units(fit.personalized_vertices), result.model.faces)
+        report = report_dict(result, stems)
+        (tmp / "report.json").write_text(json.dumps(report, indent=1))
+        summary, sections = _html_sections(result)
+        write_html_report(
+            tmp / "report.html", title=f"facefit personalisation of {len(result.fits)} scan(s)",
+            summary=summary, sections=sections,
+            footer=("Distances are from each model vertex to the scan surface (mm), left out "
+                    "where the model is masked or the scan has a border or hole. Timings: "
+                    + ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())))
+    log.info("wrote %s", out_dir)
+    return out_dir

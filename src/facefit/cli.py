@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
@@ -255,6 +256,45 @@ def personalize_command(
     """Personalise a model to scans of one person (the paper's two-pass fit)."""
     _setup_logging(verbose)
     run_personalization(model, scans, landmarks, units, output, subdivide=subdivide)
+
+
+@app.command("track")
+@handle_errors
+def track_command(
+    frames: Annotated[list[str], typer.Argument(help="Frame files, folders or glob patterns "
+                                                     "(meshes or point clouds).")],
+    model: Annotated[str, typer.Option(help="Model to track with, e.g. OUT/personalized.npz.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")],
+    landmarks: Annotated[list[Path] | None, typer.Option(
+        help="Landmark file per frame, in frame order.")] = None,
+    units: Annotated[str, typer.Option(help="Frame units: auto, mm, cm or m.")] = "auto",
+    temporal_weight: Annotated[float, typer.Option(
+        help="Temporal smoothness of the expression weights (0: off).")] = 0.0,
+    verbose: Verbose = False,
+) -> None:
+    """Track expression and pose per frame with a fixed identity (e.g. a personalised model)."""
+    from facefit.fitting.outputs import check_output_folder
+    from facefit.fitting.tracking import expand_frames, track, write_tracking
+
+    _setup_logging(verbose)
+    check_output_folder(output, marker="coefficients.csv")
+    paths = expand_frames(frames)
+    with _Progress() as progress:
+        result = track(model, paths, landmarks=_landmark_list(landmarks, len(paths)),
+                       units=units, progress=progress, temporal_weight=temporal_weight)
+    write_tracking(result, output)
+    table = Table("frame", "fit→scan RMS (mm)", "median (mm)", "main expressions")
+    for fit in result.frames:
+        stats = fit.metrics["fit_to_scan"]
+        order = np.argsort(-fit.expression)[:3]
+        top = ", ".join(f"{result.expression_names[i]} {fit.expression[i]:.2f}"
+                        for i in order if fit.expression[i] > 0.01)
+        table.add_row(escape(fit.name), f"{stats['rms']:.3f}", f"{stats['median']:.3f}",
+                      escape(top) or "neutral")
+    out.print(table)
+    out.print(f"{len(result.frames)} frame(s) in {result.seconds:.1f} s "
+              f"({len(result.frames) / max(result.seconds, 1e-9):.1f} frames/s)\n"
+              f"coefficients: {output / 'coefficients.csv'}\nfitted meshes: {output / 'fits'}")
 
 
 def main() -> None:  # pragma: no cover - console-script entry point

@@ -124,11 +124,11 @@ def test_icp_similarity_recovers_pose_and_scale():
     source = truth.inverse().apply(v)
     normals = truth.inverse().apply_vectors(vertex_normals(v, f))
     init = Similarity(1.0, Rotation.from_rotvec([0.1, -0.15, 0.1]).as_matrix() @ truth.rotation,
-                      truth.translation + [8.0, -6.0, 5.0])
+                      truth.translation + np.array([8.0, -6.0, 5.0]))
     # Exact data: the only error left is convergence. Point-to-plane converges in a few
     # iterations to ~1e-3 mm; point-to-point creeps along the surface (linear convergence).
     near = Similarity(1.05, Rotation.from_rotvec([0.03, -0.03, 0.0]).as_matrix() @ truth.rotation,
-                      truth.translation + [2.0, -2.0, 1.0])
+                      truth.translation + np.array([2.0, -2.0, 1.0]))
     for p2p, start, iterations, tol in ((True, init, 30, 0.01), (False, near, 400, 0.5)):
         res = icp_similarity(source[::3], target, start, source_normals=normals[::3],
                              point_to_plane=p2p, iterations=iterations, trim=0.9)
@@ -195,33 +195,53 @@ def bench_scans(shared_data):
     return sorted(p for p in (shared_data / "bench").glob("*/*.ply") if ".gt" not in p.name)
 
 
+def _bench_error(transform: Similarity, lm: np.ndarray, truth: Similarity) -> float:
+    return float(np.median(np.linalg.norm(transform.apply(lm) - truth.apply(lm), axis=1)))
+
+
 def test_bench_landmark_alignment(shared_data, ict):
-    errors = {}
+    plain, shaped = {}, {}
     for path in bench_scans(shared_data):
         meta = json.loads(path.with_suffix(".json").read_text())
-        scan_units = 1000.0 if meta["units"] == "m" else 1.0
-        lm = read_landmarks(path.with_name(path.stem + ".lmk68.txt")) * scan_units
+        to_mm = 1000.0 if meta["units"] == "m" else 1.0
+        lm = read_landmarks(path.with_name(path.stem + ".lmk68.txt")) * to_mm
         scan = Scan(vertices=np.zeros((1, 3)), faces=np.zeros((0, 3), np.int64),
-                    normals=np.zeros((1, 3)), to_mm=scan_units)
+                    normals=np.zeros((1, 3)), to_mm=to_mm)
         truth = _truth_scan_to_model(scan, meta)
-        est = align_from_landmarks(lm, ict["mean"], ict["landmarks"])
-        errors[path.parent.name + "/" + path.stem] = float(
-            np.median(np.linalg.norm(est.apply(lm) - truth.apply(lm), axis=1)))
-    # The mean face's landmarks differ from each person's by ~2-5 mm (identity and expression)
-    # and the files carry ~1 mm noise, so a similarity fit lands within a few mm of the truth.
-    assert max(errors.values()) <= 4.0, errors
-    assert np.mean(list(errors.values())) <= 2.5, errors
+        name = path.parent.name + "/" + path.stem
+        plain[name] = _bench_error(align_from_landmarks(lm, ict["mean"], ict["landmarks"]), lm,
+                                   truth)
+        shaped[name] = _bench_error(
+            align_from_landmarks(lm, ict["mean"], ict["landmarks"], model_basis=ict["basis"]),
+            lm, truth)
+    # The mean face's landmarks differ from each person's by 2-5 mm (identity, and expression
+    # on brows and mouth) and the files carry ~1 mm noise: a similarity onto the mean lands
+    # within ~4 mm of the truth; fitting identity modes too removes part of that.
+    assert max(plain.values()) <= 4.0, plain
+    assert np.mean(list(plain.values())) <= 2.5, plain
+    assert max(shaped.values()) <= 3.5, shaped
+    assert np.mean(list(shaped.values())) < np.mean(list(plain.values())), (plain, shaped)
 
 
 def test_bench_automatic_alignment(shared_data, ict):
-    errors = {}
+    """Every bench scan, landmarks withheld: within 3 mm median landmark error of the truth."""
+    errors, seeded = {}, {}
     for path in bench_scans(shared_data):
         meta = json.loads(path.with_suffix(".json").read_text())
         scan = load_scan(path)
         truth = _truth_scan_to_model(scan, meta)
         lm = read_landmarks(path.with_name(path.stem + ".lmk68.txt")) * scan.to_mm
+        index = ClosestPoints.from_scan(scan)
         res = align_automatically(scan, ict["mean"], ict["faces"], model_weights=ict["weights"],
-                                  model_basis=ict["basis"])
-        errors[path.parent.name + "/" + path.stem] = float(
-            np.median(np.linalg.norm(res.transform.apply(lm) - truth.apply(lm), axis=1)))
+                                  model_basis=ict["basis"], index=index)
+        name = path.parent.name + "/" + path.stem
+        errors[name] = _bench_error(res.transform, lm, truth)
+        if path.stem == "neutral":  # landmark-seeded path, once per person (time)
+            res = align_automatically(
+                scan, ict["mean"], ict["faces"], model_weights=ict["weights"],
+                model_basis=ict["basis"], index=index, model_landmark_ids=ict["landmarks"],
+                scan_landmarks=lm)
+            assert res.hypotheses_tried == 1
+            seeded[name] = _bench_error(res.transform, lm, truth)
     assert max(errors.values()) <= 3.0, errors
+    assert max(seeded.values()) <= 3.0, seeded

@@ -127,7 +127,7 @@ def test_point_cloud_uses_tangent_planes():
     d_ref = np.min(np.linalg.norm(q[:, None] - pts[None], axis=2), axis=1)
     np.testing.assert_allclose(res.distance, d_ref)
     # Normals are estimated when not given (sign: away from the centroid, here ±z).
-    est = ClosestPoints(pts + [0, 0, 0], None)
+    est = ClosestPoints(pts, None)
     assert np.allclose(np.abs(est.normals[:, 2]), 1.0, atol=1e-6)
 
 

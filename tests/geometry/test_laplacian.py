@@ -16,7 +16,8 @@ def grid(n: int = 6, spacing: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
     v = np.c_[x.ravel() * spacing, y.ravel() * spacing, np.zeros(n * n)]
     ids = np.arange(n * n).reshape(n, n)
-    a, b, c, d = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel(), ids[1:, 1:].ravel(), ids[1:, :-1].ravel()
+    a, b = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()
+    c, d = ids[1:, 1:].ravel(), ids[1:, :-1].ravel()
     return v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
 
 
@@ -49,7 +50,7 @@ def test_cotangent_matches_libigl_on_delaunay_mesh():
 
 def test_flat_grid_interior_detail_is_zero():
     v, f = grid(7)
-    v = v + [3.0, -1.0, 5.0]
+    v = v + np.array([3.0, -1.0, 5.0])
     d = detail(laplacian(v, f), v)
     interior = (v[:, 0] > 3.0) & (v[:, 0] < 3.0 + 12) & (v[:, 1] > -1.0) & (v[:, 1] < 11.0)
     assert interior.sum() == 25

@@ -125,7 +125,7 @@ def test_small_piece_inside_is_kept():
     mesh = head_mesh()
     v, f = mesh.vertices, mesh.faces
     eye = trimesh.creation.icosphere(subdivisions=2, radius=12.0)
-    ev = eye.vertices + [30.0, 30.0, 60.0]
+    ev = eye.vertices + np.array([30.0, 30.0, 60.0])
     scan = Scan.from_arrays(np.vstack([v, ev]), np.vstack([f, eye.faces + len(v)]))
     # The eyeball-like piece sits inside the head's box and has ~1% of its area: kept.
     assert len(scan.faces) == len(f) + len(eye.faces)
@@ -169,7 +169,7 @@ def test_nan_and_out_of_range_rejected(tmp_path):
         Scan.from_arrays(mesh.vertices, f)
     path = tmp_path / "n.xyz"
     path.write_text("1 2 3\nnan 1 2\n" + "0 0 0\n" * 20)
-    with pytest.raises(FileFormatError, match="n.xyz"):
+    with pytest.raises(FileFormatError, match=r"n\.xyz"):
         load_scan(path)
     with pytest.raises(FileFormatError, match="zero extent"):
         Scan.from_arrays(np.zeros((20, 3)))

@@ -12,11 +12,22 @@ when the model vertex is masked (eye and mouth cavities, ...).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
 from facefit.geometry.closest import ClosestPoints, paper_distance
 from facefit.geometry.transforms import Similarity
+from facefit.models.base import FaceModel
+
+
+def candidate_mask(model: FaceModel, exclude_regions: Sequence[str]) -> np.ndarray:
+    """``(N,)`` bool: model vertices allowed to have data (not in ``exclude_regions``)."""
+    mask = np.ones(model.n_vertices, dtype=bool)
+    for name in exclude_regions:
+        if name in model.regions:
+            mask[model.regions[name]] = False
+    return mask
 
 
 @dataclasses.dataclass

@@ -25,7 +25,11 @@ import numpy as np
 
 from facefit._threads import single_threaded_blas
 from facefit.errors import FittingError, InvalidInputError
-from facefit.fitting.correspondences import Correspondences, find_correspondences
+from facefit.fitting.correspondences import (
+    Correspondences,
+    candidate_mask,
+    find_correspondences,
+)
 from facefit.fitting.energies import charbonnier_weights, detail_operator
 from facefit.fitting.metrics import (
     distance_summary,
@@ -241,14 +245,6 @@ def _landmark_pairs(model: FaceModel, scan: Scan, landmarks) -> tuple[np.ndarray
     return points[defined] * scan.to_mm, ids[defined]
 
 
-def _candidates(model: FaceModel, excluded: Sequence[str]) -> np.ndarray:
-    mask = np.ones(model.n_vertices, dtype=bool)
-    for name in excluded:
-        if name in model.regions:
-            mask[model.regions[name]] = False
-    return mask
-
-
 def _combine_landmarks(corr: Correspondences, state: _ScanState, weight: float):
     """Merge landmark pairs into the data targets: weights add, targets average."""
     weights = corr.weights.copy()
@@ -292,7 +288,7 @@ class _Fitter:
         self.options = options
         self.progress = progress
         self.operator = detail_operator(model.mean, model.faces)
-        self.candidates = _candidates(model, options.exclude_regions)
+        self.candidates = candidate_mask(model, options.exclude_regions)
         self.bounds = _bounds(model, options)
         self.history: list[dict] = []
         self._constant_jacobians: Jacobians | None = None

@@ -282,9 +282,41 @@ def solve_bounded_quadratic(hessian: np.ndarray, gradient: np.ndarray, lower: np
         multiplier = hessian @ x - gradient
         multiplier[~(at_lower | at_upper)] = 0.0
     else:
-        log.warning("bounded solve: active set still changing after %d iterations",
-                    max_iterations)
+        # PDAS can cycle on problems far from an M-matrix; finish with the monotone
+        # primal active-set method from the point reached.
+        return _primal_active_set(hessian, gradient, lower, upper, np.clip(x, lower, upper),
+                                  solve_free)
     return np.clip(x, lower, upper)
+
+
+def _primal_active_set(hessian, gradient, lower, upper, x, solve_free,
+                       max_iterations: int = 500) -> np.ndarray:
+    """Classical primal active-set iterations from a feasible ``x`` (monotone, slower)."""
+    bounded = np.isfinite(lower) | np.isfinite(upper)
+    at_lower = bounded & (x <= lower)
+    at_upper = bounded & (x >= upper)
+    for _ in range(max_iterations):
+        free = ~(at_lower | at_upper)
+        direction = solve_free(free, x) - x
+        with np.errstate(divide="ignore", invalid="ignore"):
+            to_upper = np.where(direction > 0, (upper - x) / direction, np.inf)
+            to_lower = np.where(direction < 0, (lower - x) / direction, np.inf)
+        limits = np.where(free, np.minimum(to_upper, to_lower), np.inf)
+        alpha = min(1.0, float(limits.min()))
+        x = np.clip(x + alpha * direction, lower, upper)
+        if alpha < 1.0:
+            blocking = free & (limits <= alpha + 1e-12)
+            at_upper = at_upper | (blocking & (direction > 0))
+            at_lower = at_lower | (blocking & (direction < 0))
+            continue
+        grad = hessian @ x - gradient
+        release = (at_lower & (grad < -1e-10)) | (at_upper & (grad > 1e-10))
+        if not release.any():
+            return x
+        worst = int(np.argmax(np.abs(grad) * release))
+        at_lower[worst] = at_upper[worst] = False
+    log.warning("bounded solve stopped after %d active-set iterations", max_iterations)
+    return x
 
 
 def _split(solution: np.ndarray, n_id: int, n_ex: int, n_scans: int):

@@ -452,7 +452,8 @@ def _point_to_plane_step(
     r_point = (y - c).reshape(-1)
     sw = np.sqrt(wn)
     lam = np.sqrt(point_weight)
-    a = np.concatenate([a_plane * sw[:, None], (a_point * (lam * sw)[:, None, None]).reshape(-1, cols)])
+    a_point = (a_point * (lam * sw)[:, None, None]).reshape(-1, cols)
+    a = np.concatenate([a_plane * sw[:, None], a_point])
     b = -np.concatenate([r_plane * sw, r_point * np.repeat(lam * sw, 3)])
     x, *_ = np.linalg.lstsq(a, b, rcond=None)
     rot = Rotation.from_rotvec(x[:3]).as_matrix()
@@ -600,7 +601,10 @@ def align_automatically(
     m_w = w[candidates]
 
     if model_landmark_ids is not None and scan_landmarks is not None:
-        inits = [align_from_landmarks(scan_landmarks, mv, model_landmark_ids).inverse()]
+        from_landmarks = align_from_landmarks(
+            scan_landmarks, mv, model_landmark_ids, model_basis=basis
+        )
+        inits = [from_landmarks.inverse()]
         n_tried = 1
     else:
         inits, n_tried = _search_hypotheses(
@@ -617,7 +621,7 @@ def align_automatically(
         try:
             r = icp_similarity(
                 mv[coarse_ids], tree, init, source_normals=m_normals[coarse_ids],
-                weights=w[coarse_ids], iterations=20, trim=coarse_trim, max_angle_deg=90,
+                weights=w[coarse_ids], iterations=12, trim=coarse_trim, max_angle_deg=90,
                 point_to_plane=True, with_scale=False, tolerance=1e-3,
             )
         except FittingError:
@@ -722,7 +726,8 @@ def _refine_with_shape(
         delta = Similarity(1.0, rot, ybar + step[3:6] - rot @ ybar)
         transform = delta.compose(transform)
         coeff = coeff + step[6:]
-        if np.linalg.norm(step[:3]) < 1e-6 and np.linalg.norm(step[3:6]) < 1e-4:
+        # Converged: the pose moves points by well under a micrometre per step.
+        if np.linalg.norm(step[:3]) < 5e-6 and np.linalg.norm(step[3:6]) < 5e-4:
             break
     return IcpResult(transform, rms, inlier_fraction, it), coeff
 
@@ -810,7 +815,8 @@ def _search_hypotheses(
     inside the capture range of point-to-plane ICP). For each, the model region is put
     against the front-most slab of the scan along its forward direction (the front-most
     points, a robust percentile, coincide along it; across it the region's centroid goes to the
-    centroid of the scan points in a slab as deep as the region) and a grid of translations around that is scored by the truncated
+    centroid of the scan points in a slab as deep as the region) and a grid of translations
+    around that is scored by the truncated
     distance of ``m_pts`` to the scan, looked up in a voxel distance field, all vectorised.
 
     Returns

@@ -283,7 +283,9 @@ def _build_scan(
             raise FileFormatError(where, "every triangle is degenerate or duplicate")
         v, f, source = _keep_main_components(v, f, where)
     elif len(v) < 10:
-        raise FileFormatError(where, f"expected at least 10 points in a point cloud, found {len(v)}")
+        raise FileFormatError(
+            where, f"expected at least 10 points in a point cloud, found {len(v)}"
+        )
 
     extent = float(np.max(v.max(0) - v.min(0)))
     if extent <= 0:

@@ -1,0 +1,139 @@
+"""Personalisation on the bench people: accuracy at the ground truth, wall time, nricp baseline.
+
+Run: ``python benchmarks/bench_personalize.py [--persons person011_0 ...] [--quick]
+[--no-nricp] [--model default|PATH]``.
+
+For every person in ``<shared>/data/bench`` (``FACEFIT_SHARED`` or ``../shared``), with and
+without landmarks, the four training scans listed in ``person.json`` are personalised together.
+Per scan the distance from each ``<scan>.gt_narrow.npy`` point to the fitted surface (scan
+frame, mm) is summarised for the generic (pass-1) and the personalised (pass-2) fit; the
+acceptance of issue 5 is personalised RMS ≤ 0.5 mm and generic/personalised RMS ≥ 2.5.
+
+Baseline, same run: ``trimesh.registration.nricp_amberg`` with its default step schedule fits
+the model's mean mesh (started at facefit's landmark alignment, with the 68 landmarks as its
+landmark term, and a 10 mm match threshold since its default of 0.1 is in scan units) to ONE
+scan; the ratio printed is facefit's time on all four scans over nricp's time on one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from facefit.fitting.metrics import distance_summary, points_to_surface
+from facefit.fitting.personalize import personalize
+from facefit.geometry.alignment import align_from_landmarks, read_landmarks
+from facefit.geometry.scan import load_scan
+from facefit.models import load_model
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
+BENCH = SHARED / "data" / "bench"
+MAX_RMS_MM = 0.5
+MIN_RATIO = 2.5
+QUICK = {"pass1_iterations": 6, "pass2_iterations": 4}
+NRICP_THRESHOLD_MM = 10.0
+
+
+def gt_errors(fit, vertices, faces, pose, gt_path: Path) -> np.ndarray:
+    """Distances (mm) from the scan's gt_narrow points to a fit given in the model frame."""
+    gt = np.load(gt_path) * fit.scan.to_mm
+    return points_to_surface(gt, pose.apply(vertices), faces)
+
+
+def run_person(model, person: Path, use_landmarks: bool, options: dict):
+    names = json.loads((person / "person.json").read_text())["train"]
+    scans = [person / f"{n}.ply" for n in names]
+    landmarks = [person / f"{n}.lmk68.txt" for n in names] if use_landmarks else None
+    t = time.perf_counter()
+    result = personalize(model, scans, landmarks, **options)
+    seconds = time.perf_counter() - t
+    rows = []
+    for name, fit in zip(names, result.fits, strict=True):
+        gt = person / f"{name}.gt_narrow.npy"
+        generic = distance_summary(gt_errors(fit, fit.generic_vertices, model.faces,
+                                             fit.generic_pose, gt))
+        personal = distance_summary(gt_errors(fit, fit.personalized_vertices,
+                                              result.model.faces, fit.pose, gt))
+        ratio = generic["rms"] / personal["rms"]
+        ok = personal["rms"] <= MAX_RMS_MM and ratio >= MIN_RATIO
+        rows.append((name, generic, personal, ratio, ok))
+    return rows, seconds
+
+
+def run_nricp(model, person: Path, name: str):
+    import trimesh
+    from trimesh.registration import nricp_amberg
+
+    scan = load_scan(person / f"{name}.ply")
+    lm = read_landmarks(person / f"{name}.lmk68.txt") * scan.to_mm
+    ids = model.landmarks["ibug68"]
+    pose = align_from_landmarks(lm, model.mean, ids).inverse()
+    source = trimesh.Trimesh(pose.apply(model.mean), model.faces, process=False)
+    target = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    defined = ids >= 0
+    t = time.perf_counter()
+    out = nricp_amberg(source, target, source_landmarks=ids[defined],
+                       target_positions=lm[defined], distance_threshold=NRICP_THRESHOLD_MM)
+    seconds = time.perf_counter() - t
+    gt = np.load(person / f"{name}.gt_narrow.npy") * scan.to_mm
+    return distance_summary(points_to_surface(gt, out, model.faces)), seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--persons", nargs="*", default=None,
+                        help="bench people (default: all)")
+    parser.add_argument("--model", default="default",
+                        help="'default' or a model file load_model accepts")
+    parser.add_argument("--quick", action="store_true", help="fewer outer iterations")
+    parser.add_argument("--no-nricp", action="store_true", help="skip the nricp baseline")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+
+    persons = ([BENCH / p for p in args.persons] if args.persons
+               else sorted(p for p in BENCH.iterdir() if (p / "person.json").is_file()))
+    model = load_model(args.model)
+    options = QUICK if args.quick else {}
+    print(f"model {model.name}: {model.n_vertices} vertices, {model.n_identity} identity, "
+          f"{model.n_expression} expression; options {options or 'defaults'}")
+    header = (f"{'person':13s} {'lmk':3s} {'scan':8s} | {'generic':>7} {'personal':>8} "
+              f"{'ratio':>5} {'median':>6} {'p95':>6} | {'result':6s}")
+    print("RMS / median / p95 in mm at gt_narrow points (scan frame); "
+          f"PASS = personalised RMS <= {MAX_RMS_MM} and ratio >= {MIN_RATIO}")
+    print(header)
+    print("-" * len(header))
+    times = {}
+    all_ok = True
+    for person in persons:
+        for use_landmarks in (True, False):
+            rows, seconds = run_person(model, person, use_landmarks, options)
+            times[person.name, use_landmarks] = seconds
+            for name, generic, personal, ratio, ok in rows:
+                all_ok &= ok
+                print(f"{person.name:13s} {'yes' if use_landmarks else 'no':3s} {name:8s} | "
+                      f"{generic['rms']:7.3f} {personal['rms']:8.3f} {ratio:5.2f} "
+                      f"{personal['median']:6.3f} {personal['p95']:6.3f} | "
+                      f"{'PASS' if ok else 'FAIL':6s}")
+            print(f"{'':13s} {'':3s} {'time':8s} | {seconds:6.1f} s for {len(rows)} scans")
+    print(f"acceptance: {'PASS' if all_ok else 'FAIL'} on every scan")
+
+    if not args.no_nricp:
+        person, name = persons[0], "neutral"
+        summary, seconds = run_nricp(model, person, name)
+        ours = times[person.name, True]
+        print(f"\nnricp_amberg on {person.name}/{name} ({model.n_vertices}-vertex mean, "
+              f"landmark start): {seconds:.1f} s, RMS {summary['rms']:.3f} mm, median "
+              f"{summary['median']:.3f}, p95 {summary['p95']:.3f}")
+        print(f"facefit, 4 scans of {person.name} with landmarks: {ours:.1f} s; "
+              f"time ratio facefit(4 scans) / nricp(1 scan) = {ours / seconds:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -110,19 +110,20 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     times = {}
-    all_ok = True
+    passed = total = 0
     for person in persons:
         for use_landmarks in (True, False):
             rows, seconds = run_person(model, person, use_landmarks, options)
             times[person.name, use_landmarks] = seconds
             for name, generic, personal, ratio, ok in rows:
-                all_ok &= ok
+                passed += ok
+                total += 1
                 print(f"{person.name:13s} {'yes' if use_landmarks else 'no':3s} {name:8s} | "
                       f"{generic['rms']:7.3f} {personal['rms']:8.3f} {ratio:5.2f} "
                       f"{personal['median']:6.3f} {personal['p95']:6.3f} | "
                       f"{'PASS' if ok else 'FAIL':6s}")
             print(f"{'':13s} {'':3s} {'time':8s} | {seconds:6.1f} s for {len(rows)} scans")
-    print(f"acceptance: {'PASS' if all_ok else 'FAIL'} on every scan")
+    print(f"acceptance: {passed}/{total} scans pass -> {'PASS' if passed == total else 'FAIL'}")
 
     if not args.no_nricp:
         person, name = persons[0], "neutral"

@@ -8,10 +8,10 @@ One synthetic person is made from the embedded CC0 default model, so the example
 and no real data is shipped:
 
 1. **Identity**: ``θ ~ N(0, 0.8²)`` per component (seeded).
-2. **Person-specific detail the model cannot reach**: five asymmetric Gaussian bumps and dents
-   (1–2 mm high, σ 5–12 mm, on cheek, nose, brow, chin and forehead) displaced along the
-   neutral face's normals on the once-subdivided mesh; the same offsets in every expression,
-   as the personalised ``U*`` of the paper.
+2. **Person-specific detail the model cannot reach**: eight asymmetric Gaussian bumps and
+   dents (1–2 mm high, σ 5–12 mm, on cheeks, nose, brow, chin, jaw, temple and forehead)
+   displaced along the neutral face's normals on the once-subdivided mesh; the same offsets
+   in every expression, as the personalised ``U*`` of the paper.
 3. **Expressions**: neutral; smile (``mouthSmileLeft/Right`` 0.7, ``cheekSquintLeft/Right``
    0.3); open jaw (``jawOpen`` 0.5, ``mouthFunnel`` 0.2).
 4. **Re-tessellation as a scanner does it**: the subdivided instance is ray-cast
@@ -21,6 +21,8 @@ and no real data is shipped:
    model. Pixels whose first hit is an eye socket or mouth cavity of the model are dropped
    (scanners see dark, shiny eyes and mouths as holes), and so are grid triangles facing more
    than 75° away from the camera (the sides of the head, and bridges across occlusions).
+   Only the largest connected piece is kept (the neck, cut off below the chin, and ear
+   fragments are dropped), so each scan is one piece of face and front scalp.
 5. **Noise and holes**: 0.1 mm Gaussian noise along the vertex normals; two round holes
    (cheek and forehead).
 6. **Pose and units**: a random rotation (up to 25° about a random axis) and translation (up to
@@ -75,6 +77,9 @@ BUMPS = (
     ("right brow dent", (19,), (0.0, 7.0, 0.0), -1.2, 7.0),
     ("chin dent", (8,), (6.0, 9.0, 0.0), -1.5, 6.0),
     ("left forehead", (24,), (5.0, 30.0, 0.0), 1.0, 12.0),
+    ("right cheek dent", (36, 48, 3), (-3.0, 0.0, 0.0), -1.6, 8.0),
+    ("left jaw bump", (11, 57), (8.0, 4.0, 0.0), 1.4, 9.0),
+    ("right temple", (17,), (2.0, 18.0, 0.0), 1.5, 10.0),
 )
 
 #: Holes: (iBUG landmark rows of the anchor, offset in mm, radius in mm).
@@ -209,6 +214,19 @@ def compact(points: np.ndarray, triangles: np.ndarray, keep: np.ndarray
     return points[used], remap[triangles], used
 
 
+def largest_piece(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """``(V,)`` bool: vertices of the largest edge-connected piece."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(points)
+    edges = coo_matrix((np.ones(triangles.size), (triangles.ravel(),
+                                                  np.roll(triangles, 1, axis=1).ravel())),
+                       shape=(n, n))
+    _, label = connected_components(edges, directed=False)
+    return label == np.argmax(np.bincount(label))
+
+
 def normals_of(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals ``(V, 3)``."""
     t = points[triangles]
@@ -270,7 +288,9 @@ def make_examples(out_dir: Path) -> list[Path]:
     written: list[Path] = []
     truth: dict = {
         "description": "Ground truth of the facefit example scans (tools/make_example_scans.py)",
-        "model": "default", "seed": SEED, "identity_sigma": IDENTITY_SIGMA,
+        "model": "default", "seed": SEED,
+        "seed_use": "identity: default_rng(seed); scan k (from 1): default_rng([seed, k])",
+        "identity_sigma": IDENTITY_SIGMA,
         "identity": identity.tolist(),
         "detail_bumps": [{"where": w, "anchor_ibug_rows": list(r), "offset_mm": list(o),
                           "height_mm": h, "sigma_mm": s} for w, r, o, h, s in BUMPS],
@@ -280,7 +300,9 @@ def make_examples(out_dir: Path) -> list[Path]:
                            "coordinates = x_scan_mm / to_mm",
         "scans": [],
     }
-    for name, expression, units in SCANS:
+    for k, (name, expression, units) in enumerate(SCANS):
+        # one stream per scan, so changing one scan leaves the others as they are
+        rng = np.random.default_rng([SEED, k + 1])
         shape = operator @ model.instance(identity, expression) + offsets
         tilt = rng.uniform(-1.0, 1.0, 2) * MAX_CAMERA_TILT_DEG
         camera = Rotation.from_euler("yx", tilt, degrees=True).as_matrix()
@@ -290,6 +312,7 @@ def make_examples(out_dir: Path) -> list[Path]:
             centre = nearest(points, shape[lm_ids[list(rows)]].mean(0) + np.asarray(offset))
             keep &= np.linalg.norm(points - centre, axis=1) > radius
         points, triangles, _ = compact(points, triangles, keep)
+        points, triangles, _ = compact(points, triangles, largest_piece(points, triangles))
         points = points + rng.normal(0.0, NOISE_MM, len(points))[:, None] * normals_of(
             points, triangles)
         landmarks = shape[lm_ids] + rng.normal(0.0, LANDMARK_NOISE_MM / np.sqrt(3), (68, 3))

@@ -54,7 +54,6 @@ def face_model(subdivisions: int = 4, n_identity: int = 6, seed: int = 0) -> Lin
     rng = np.random.default_rng(seed)
     mean, faces, unit = face_cap(subdivisions)
     normals = vertex_normals(mean, faces)
-    n = len(mean)
     freq = rng.normal(size=(n_identity, 3))
     freq *= rng.uniform(1.2, 2.2, size=(n_identity, 1)) / np.linalg.norm(freq, axis=1,
                                                                              keepdims=True)

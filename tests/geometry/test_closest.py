@@ -112,6 +112,20 @@ def test_on_boundary_flags_border_edges_and_vertices():
     np.testing.assert_allclose(res.distance[3], np.sqrt(51.0))
 
 
+def test_surface_query_agrees_with_query():
+    v, f = with_hole(*noisy_sphere(6))
+    rng = np.random.default_rng(7)
+    q = v[rng.integers(0, len(v), 300)] * 1.02 + rng.normal(0, 3.0, (300, 3))
+    cp = ClosestPoints(v, f)
+    full = cp.query(q)
+    surface, normal, border, distance = cp.surface_query(q)
+    np.testing.assert_array_equal(surface, full.surface_point)
+    np.testing.assert_array_equal(normal, full.normal)
+    np.testing.assert_array_equal(border, full.on_boundary)
+    np.testing.assert_array_equal(distance, full.distance)
+    assert border.any() and not border.all()  # the hole's rim is hit by some queries
+
+
 def test_point_cloud_uses_tangent_planes():
     rng = np.random.default_rng(5)
     pts = np.c_[rng.uniform(-50, 50, (2000, 2)), np.zeros(2000)]

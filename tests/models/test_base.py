@@ -91,7 +91,7 @@ def test_subdivided_instance_is_subdivided_instance(any_model, levels):
     assert fine.metadata["subdivision_levels"] == levels
 
 
-def test_subdivided_regions_take_midpoints_of_member_edges(any_model):
+def test_subdivided_regions_take_midpoints_of_edges_touching_them(any_model):
     fine = any_model.subdivided()
     operator, _ = midpoint_subdivision(any_model.faces, any_model.n_vertices)
     lips = set(any_model.regions["lips"].tolist())  # grid vertices 1, 2, 6, 7: a square
@@ -99,11 +99,12 @@ def test_subdivided_regions_take_midpoints_of_member_edges(any_model):
     rows = sp.csr_matrix(operator)[any_model.n_vertices:]
     for r in range(rows.shape[0]):
         parents = set(rows.indices[rows.indptr[r]:rows.indptr[r + 1]].tolist())
-        if parents <= lips:
+        if parents & lips:
             expected.add(any_model.n_vertices + r)
     assert set(fine.regions["lips"].tolist()) == expected
-    # the square 1-2-7-6 has 4 sides and 1 diagonal: 5 new midpoints
-    assert len(expected) == 4 + 5
+    # every edge touching the square 1-2-7-6 gets its midpoint: more than the 5 edges
+    # inside it (4 sides, 1 diagonal), fewer than all edges
+    assert 4 + 5 < len(expected) < fine.n_vertices
 
 
 def test_subdivided_zero_levels_is_equal_copy(any_model):

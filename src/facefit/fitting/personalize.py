@@ -44,7 +44,11 @@ from facefit.fitting.solver import (
     coefficient_hessian,
     solve_coefficients,
 )
-from facefit.geometry.alignment import align_automatically, align_from_landmarks, read_landmarks
+from facefit.geometry.alignment import (
+    align_automatically,
+    align_from_landmarks,
+    read_landmarks,
+)
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import Scan, load_scan, vertex_normals
 from facefit.geometry.transforms import Similarity, umeyama
@@ -54,7 +58,8 @@ log = logging.getLogger(__name__)
 
 #: Model regions that never get data correspondences by default: a scan shows eyeballs,
 #: teeth or nothing where a model has cavities, so matching them only drags the fit.
-DEFAULT_EXCLUDED_REGIONS = ("eye_cavities", "mouth_interior", "teeth", "eyelashes")
+DEFAULT_EXCLUDED_REGIONS = (
+    "eye_cavities", "mouth_interior", "teeth", "eyelashes", "eye_overlays")
 
 ProgressCallback = Callable[[str, int, int], None]
 
@@ -113,7 +118,7 @@ class PersonalizeOptions:
     expression_prior_weight: float = 1.0
     offset_weight: float = 1e-3
     landmark_weight: float = 20.0
-    max_distance: tuple[float, float] = (30.0, 8.0)
+    max_distance: tuple[float, float] = (30.0, 3.0)
     median_factor: float = 3.0
     max_angle_deg: float = 60.0
     exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
@@ -372,20 +377,31 @@ class _Fitter:
         return identity, offsets
 
 
-def _initial_pose(model: FaceModel, scan: Scan, name: str, landmarks, landmark_ids
-                  ) -> Similarity:
-    if landmarks is not None:
-        to_model = align_from_landmarks(landmarks, model.mean, _full_ibug(model, landmark_ids))
-        return to_model.inverse()
+#: Model regions the automatic alignment matches: the whole head but the cut neck and the
+#: cavities. Matching the face alone lets an open mouth or a raised brow pull the face
+#: onto the wrong part of a head scan (measured on the bench scans).
+ALIGNMENT_REGIONS = ("face", "ears", "scalp")
+
+
+def _alignment_weights(model: FaceModel) -> np.ndarray:
     weights = np.zeros(model.n_vertices)
-    weights[model.regions.get("face", np.arange(model.n_vertices))] = 1.0
-    alignment = align_automatically(scan, model.mean, model.faces, model_weights=weights)
-    log.info("%s: automatic alignment (score %.2f)", name, alignment.score)
-    return alignment.transform.inverse()
+    for name in ALIGNMENT_REGIONS:
+        weights[model.regions.get(name, [])] = 1.0
+    return weights if weights.any() else np.ones(model.n_vertices)
 
 
-def _full_ibug(model: FaceModel, landmark_ids) -> np.ndarray:
-    return model.landmarks["ibug68"]
+def _landmark_pose(model: FaceModel, landmarks: np.ndarray) -> Similarity:
+    """Model → scan similarity from scan landmarks ``(L, 3)`` (mm)."""
+    return align_from_landmarks(landmarks, model.instance(), model.landmarks["ibug68"]).inverse()
+
+
+def _automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str
+                    ) -> Similarity:
+    """Model → scan similarity without landmarks (pass 1 then refines it)."""
+    result = align_automatically(scan, model.instance(), model.faces,
+                                 model_weights=_alignment_weights(model), index=index)
+    log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
+    return result.transform.inverse()
 
 
 @single_threaded_blas
@@ -432,17 +448,19 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     timings["load"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    states = []
+    names = [_scan_name(scan, k) for k, scan in enumerate(loaded)]
+    indices = [ClosestPoints.from_scan(scan) for scan in loaded]
+    lm_points: list = [None] * len(loaded)
+    lm_ids: list = [None] * len(loaded)
+    poses: list = [None] * len(loaded)
     for k, scan in enumerate(loaded):
-        name = _scan_name(scan, k)
-        lm = landmarks[k] if landmarks is not None else None
-        lm_points = lm_ids = None
-        if lm is not None:
-            lm_points, lm_ids = _landmark_pairs(model, scan, lm)
-        pose = _initial_pose(model, scan, name, None if lm is None
-                             else _scan_landmarks_for_alignment(model, scan, lm), lm_ids)
-        states.append(_ScanState(name, scan, ClosestPoints.from_scan(scan), pose, lm_points,
-                                 lm_ids, model.expression_vector()))
+        if landmarks is not None and landmarks[k] is not None:
+            lm_points[k], lm_ids[k] = _landmark_pairs(model, scan, landmarks[k])
+            poses[k] = _landmark_pose(model, _scan_landmarks_for_alignment(scan, landmarks[k]))
+        else:
+            poses[k] = _automatic_pose(model, scan, indices[k], names[k])
+    states = [_ScanState(names[k], loaded[k], indices[k], poses[k], lm_points[k], lm_ids[k],
+                         model.expression_vector()) for k in range(len(loaded))]
     timings["align"] = time.perf_counter() - t0
 
     # Pass 1: identity and expressions on the generic model.
@@ -502,7 +520,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         options=opts, history=fitter.history + fitter2.history)
 
 
-def _scan_landmarks_for_alignment(model: FaceModel, scan: Scan, landmarks) -> np.ndarray:
+def _scan_landmarks_for_alignment(scan: Scan, landmarks) -> np.ndarray:
     """Scan landmarks ``(L, 3)`` in mm, in file row order (68 or 51 rows)."""
     if isinstance(landmarks, (str, PathLike, Path)):
         points = read_landmarks(landmarks)

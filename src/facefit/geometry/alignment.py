@@ -477,7 +477,7 @@ class AlignmentResult:
         Robust error of the best hypothesis: mean truncated squared distance (mm²) of the
         model sample points to the scan, truncated at ``truncation_mm``; lower is better.
     hypotheses_tried : int
-        Initial orientations refined.
+        Poses scored by the global search (1 when seeded by landmarks).
     rms : float
         RMS (mm) of the final ICP inliers.
     inlier_fraction : float
@@ -522,14 +522,25 @@ def align_automatically(
 ) -> AlignmentResult:
     """Find the similarity from a scan to the model frame without landmarks.
 
-    Hypotheses for the orientation: the model's mean face normal turned onto the scan's
-    (an open scan faces the cameras, so its outward normals point, on average, the way the face
-    looks), with twelve rolls about it; and the 24 ways of matching the principal axes of the
-    scan to those of the model region (for closed or odd scans). Each is placed by centroids at
-    unit scale, refined by a short trimmed ICP on a few hundred model points, and the best
-    ``keep_best`` by a truncated robust error are refined further on more points
-    (point-to-plane). Model points go to the scan, so scan clutter (hair, shoulders) does not
-    pull, and matches on scan borders/holes are dropped.
+    1. Global search (no assumption on orientation): 720 rotations covering SO(3) (60 forward
+       directions × 12 rolls); for each, the model region is placed against the front-most
+       slab of the scan along its forward direction and a grid of translations around that
+       is scored by the truncated distance of ~80 model points to a voxel distance field of
+       the scan, all vectorised (~54k poses). The best ``n_hypotheses`` distinct ones go on.
+    2. Each is refined by a short trimmed rigid point-to-plane ICP (``n_coarse`` points) and
+       ranked by a truncated robust error.
+    3. The best ``keep_best`` are refined by trimmed point-to-plane ICP with scale
+       (``n_fine`` points) and, when ``model_basis`` is given, by a joint Gauss-Newton fit of
+       the rigid pose and the shape modes; the lowest robust error wins.
+
+    Model points are matched to the scan (not the reverse), so scan clutter (hair,
+    shoulders, clothing) does not pull; matches on scan borders/holes and with incompatible
+    normals are dropped and the worst ones trimmed, so holes, missing parts and expressions
+    have little influence.
+
+    Without ``model_basis`` the pose is that of the mean face, which for a real person is a
+    few mm (a few degrees of pitch) away from the pose of their own model instance; pass a
+    few identity modes for a pose within ~1-2 mm of it.
 
     Parameters
     ----------
@@ -567,7 +578,7 @@ def align_automatically(
         normal (mm per unit coefficient). When given, the pose is refined jointly with these
         modes, which removes most of the pose bias from the person not looking like the mean.
     shape_rounds : int
-        Alternations of mode fit and similarity ICP.
+        Joint pose + mode Gauss-Newton iterations, in tens.
     shape_noise_mm : float
         Assumed residual noise (mm) weighing the data against the mode prior.
     truncation_mm : float
@@ -882,21 +893,3 @@ def _search_hypotheses(
         if len(chosen) == keep:
             break
     return chosen, int(scores.size)
-
-
-def _mean_scan_normal(scan: Scan) -> np.ndarray | None:
-    """Area-weighted mean outward normal of the scan, or None when it is ~0 (closed scan)."""
-    if scan.is_point_cloud:
-        n = scan.normals.sum(0)
-        total = len(scan.normals)
-    else:
-        v, f = scan.vertices, scan.faces
-        cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        n = cross.sum(0)
-        total = np.linalg.norm(cross, axis=1).sum()
-    norm = np.linalg.norm(n)
-    # A closed surface has zero net area vector; below 10 % of the total the direction says
-    # little about where the cameras were.
-    if total <= 0 or norm < 0.1 * total:
-        return None
-    return n / norm

@@ -138,11 +138,12 @@ class ClosestPoints:
     @classmethod
     def from_scan(cls, scan) -> ClosestPoints:
         """Index a :class:`facefit.geometry.scan.Scan` (keeps its normals and borders)."""
+        border = scan.boundary_vertices
         return cls(
             scan.vertices,
             scan.faces,
             normals=scan.normals if scan.is_point_cloud else None,
-            boundary_vertices=scan.boundary_vertices,
+            boundary_vertices=border if len(border) == len(scan.vertices) else None,
         )
 
     def nearest_vertex(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -271,7 +271,9 @@ class FaceModel(ABC):
         New vertices sit at edge midpoints and every basis is interpolated the same way,
         so ``subdivided().instance(θ, ψ)`` is the midpoint subdivision of
         ``instance(θ, ψ)``. Old vertices keep their ids, so landmarks carry over
-        unchanged; a new vertex belongs to a region when both edge ends do.
+        unchanged; a new vertex belongs to a region when either edge end does, so the
+        seam between two regions belongs to both (a mask such as ``eye_cavities`` keeps
+        covering its border, and ``face`` keeps reaching it).
         """
         from facefit.geometry.subdivision import midpoint_subdivision
 
@@ -282,12 +284,12 @@ class FaceModel(ABC):
             operator, faces = midpoint_subdivision(model.faces, model.n_vertices)
             finer = model._map_vertices(operator, faces)
             # rows of the operator for new vertices have two 0.5 entries; a new vertex is in
-            # a region exactly when both of its parents are.
+            # a region when one of its parents is.
             regions = {}
             for name, ids in model.regions.items():
                 member = np.zeros(model.n_vertices)
                 member[ids] = 1.0
-                regions[name] = np.flatnonzero(operator @ member > 0.999)
+                regions[name] = np.flatnonzero(operator @ member > 0.25)
             finer.regions = regions
             finer.landmarks = {k: v.copy() for k, v in model.landmarks.items()}
             finer.metadata["subdivision_levels"] = int(model.metadata.get(

@@ -1,0 +1,113 @@
+"""Correspondence hygiene: borders, normals, masks, outliers, and the frame round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facefit.fitting.correspondences import find_correspondences
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.transforms import Similarity
+
+# Model frame → scan frame: scale 2.5 (e.g. a model in cm-sized units against a mm scan).
+POSE = Similarity.from_rotvec(2.5, [0.3, -0.5, 0.2], [40.0, -10.0, 200.0])
+
+
+def plane_scan(size: float = 100.0, n: int = 21) -> ClosestPoints:
+    """A square z = 0 grid in the scan frame (mm), normals +Z, border on its rim."""
+    x, y = np.meshgrid(np.linspace(-size / 2, size / 2, n), np.linspace(-size / 2, size / 2, n))
+    v = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    ids = np.arange(n * n).reshape(n, n)
+    a, b = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()
+    c, d = ids[1:, 1:].ravel(), ids[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return ClosestPoints(v, faces)
+
+
+def model_points(scan_points: np.ndarray, normals_scan: np.ndarray):
+    """Model-frame points and normals that map onto given scan-frame points and normals."""
+    inverse = POSE.inverse()
+    return inverse.apply(scan_points), normals_scan @ POSE.rotation  # Rᵀ n
+
+
+def query(points_scan, normals_scan=None, candidates=None, **kwargs):
+    normals_scan = np.tile([0.0, 0.0, 1.0], (len(points_scan), 1)) if normals_scan is None \
+        else normals_scan
+    points, normals = model_points(np.asarray(points_scan, float), np.asarray(normals_scan))
+    candidates = np.ones(len(points), bool) if candidates is None else candidates
+    kwargs.setdefault("max_distance", 10.0)
+    return find_correspondences(points, normals, POSE, plane_scan(),
+                                candidates=candidates, **kwargs)
+
+
+def test_targets_round_trip_through_a_scaled_pose():
+    rng = np.random.default_rng(0)
+    scan_points = np.c_[rng.uniform(-40, 40, (50, 2)), rng.uniform(-5, 5, 50)]
+    corr = query(scan_points)
+    assert corr.n_accepted == 50
+    # Plane branch: the projection onto z = 0, straight below/above each query.
+    expected_scan = np.c_[scan_points[:, :2], np.zeros(50)]
+    np.testing.assert_allclose(corr.scan_targets, expected_scan, atol=1e-9)
+    np.testing.assert_allclose(POSE.apply(corr.targets), corr.scan_targets, atol=1e-9)
+    # Model-frame distances are the scan distances divided by the pose scale.
+    np.testing.assert_allclose(corr.distance, np.abs(scan_points[:, 2]) / POSE.scale,
+                               atol=1e-9)
+    points, _ = model_points(scan_points, np.tile([0.0, 0, 1], (50, 1)))
+    np.testing.assert_allclose(np.linalg.norm(points - corr.targets, axis=1), corr.distance,
+                               atol=1e-9)
+    assert corr.use_plane[np.abs(scan_points[:, 2]) > 1e-6].all()
+
+
+def test_vertex_branch_wins_when_the_plane_point_is_farther():
+    # A query exactly above a grid vertex: both candidates coincide (distance ties go to the
+    # vertex); a query beyond the plane's edge projects onto the plane far from the surface.
+    corr = query(np.array([[0.0, 0.0, 2.0]]))
+    np.testing.assert_allclose(corr.scan_targets, [[0.0, 0.0, 0.0]], atol=1e-9)
+    assert corr.distance[0] == pytest.approx(2.0 / POSE.scale)
+
+
+def test_rejects_pairs_whose_closest_point_is_on_the_border():
+    inside = [[0.0, 0.0, 1.0], [30.0, -20.0, -1.0]]
+    outside = [[70.0, 0.0, 1.0], [0.0, -60.0, 0.5], [55.0, 55.0, 0.0]]  # beyond the rim
+    corr = query(np.array(inside + outside), max_distance=100.0)
+    np.testing.assert_array_equal(corr.weights, [1, 1, 0, 0, 0])
+    kept = query(np.array(inside + outside), max_distance=100.0, reject_boundary=False)
+    np.testing.assert_array_equal(kept.weights, [1, 1, 1, 1, 1])
+
+
+def test_rejects_normals_beyond_max_angle():
+    angles = np.radians([0.0, 45.0, 59.0, 61.0, 125.0, 180.0])
+    normals = np.c_[np.sin(angles), np.zeros(6), np.cos(angles)]
+    points = np.c_[np.linspace(-20, 20, 6), np.zeros(6), np.full(6, 1.0)]
+    corr = query(points, normals)
+    np.testing.assert_array_equal(corr.weights, [1, 1, 1, 0, 0, 0])
+    strict = query(points, normals, max_angle_deg=30.0)
+    np.testing.assert_array_equal(strict.weights, [1, 0, 0, 0, 0, 0])
+    # Point clouds with unknown orientation: a flipped normal is as good as a correct one.
+    unsigned = query(points, normals, unsigned_normals=True)
+    np.testing.assert_array_equal(unsigned.weights, [1, 1, 1, 0, 1, 1])
+
+
+def test_masked_candidates_get_no_weight():
+    points = np.c_[np.linspace(-20, 20, 8), np.zeros(8), np.full(8, 0.5)]
+    mask = np.array([True, False, True, True, False, False, True, True])
+    corr = query(points, candidates=mask)
+    np.testing.assert_array_equal(corr.weights, mask.astype(float))
+    assert corr.n_accepted == 5
+
+
+def test_far_outliers_are_rejected_and_the_threshold_follows_the_median():
+    rng = np.random.default_rng(1)
+    near = np.c_[rng.uniform(-40, 40, (40, 2)), rng.uniform(-1, 1, 40)]
+    far = np.c_[rng.uniform(-40, 40, (5, 2)), np.full(5, 150.0)]
+    corr = query(np.vstack([near, far]), max_distance=5.0)
+    np.testing.assert_array_equal(corr.weights, np.r_[np.ones(40), np.zeros(5)])
+    # Model-frame threshold: the larger of max_distance and 3 × the median candidate distance.
+    assert corr.threshold == pytest.approx(5.0)
+    # A poor start (everything ~20 mm off in the scan, 8 mm in the model frame) keeps its pairs:
+    # the threshold grows to 3 × the median instead of rejecting all of them.
+    off = np.c_[near[:, :2], np.full(40, 20.0) + rng.uniform(-2, 2, 40)]
+    poor = query(np.vstack([off, far]), max_distance=1.0)
+    median = np.median(poor.distance)  # every pair is a candidate with agreeing normals
+    assert poor.threshold == pytest.approx(3.0 * median)
+    np.testing.assert_array_equal(poor.weights, np.r_[np.ones(40), np.zeros(5)])

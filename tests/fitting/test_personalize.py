@@ -1,0 +1,316 @@
+"""End-to-end personalisation on synthetic people with known truth, bad inputs, real data.
+
+The synthetic person is an instance of a small linear model plus a smooth per-vertex detail
+field (up to 2 mm) that no model coefficient reaches, seen in three expressions under known
+similarity poses (scales ≠ 1, one scan in metres). The scans are the truth meshes subdivided
+once, so a perfect fit has zero error and pass 2 (with ``U*`` on the subdivided model) can
+reach it. Errors are measured on the central face (away from the scan's rim, where borders
+are rejected by design), in the scan frame, mm.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import trimesh
+from _fitting_helpers import (
+    AXES_MM,
+    EXPRESSIONS,
+    POSES,
+    face_model,
+    person_detail,
+    rotation_angle_deg,
+    subdivide,
+)
+
+import facefit
+from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
+from facefit.fitting.metrics import distance_summary, points_to_surface
+from facefit.fitting.personalize import personalize
+from facefit.geometry.scan import Scan, vertex_normals
+from facefit.models import load_model
+from facefit.models.multilinear import hosvd_model
+
+METRES = 1  # index of the scan stored in metres
+FAST = {"pass1_iterations": 6, "pass2_iterations": 4}
+
+
+def unit_directions(vertices: np.ndarray) -> np.ndarray:
+    d = vertices / AXES_MM
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def make_person(model, identity_scale: float = 1.0, detail_mm: float = 2.0, garbage=None):
+    """Scans (Scan objects), landmark arrays (scan units) and the truth of one person."""
+    rng = np.random.default_rng(5)
+    theta = identity_scale * rng.normal(size=model.n_identity)
+    detail = person_detail(model, detail_mm)
+    scans, landmarks, truths = [], [], []
+    for k, (pose, psi) in enumerate(zip(POSES, EXPRESSIONS, strict=True)):
+        truth = model.instance(theta, psi) + detail
+        vertices, faces = subdivide(truth, model.faces)
+        if garbage is not None:
+            vertices = garbage(vertices, faces)
+        to_file = 1e-3 if k == METRES else 1.0
+        scans.append(Scan.from_arrays(pose.apply(vertices) * to_file, faces, units="auto"))
+        landmarks.append(pose.apply(truth[model.landmarks["ibug68"]]) * to_file)
+        truths.append(truth)
+    return {"theta": theta, "detail": detail, "scans": scans, "landmarks": landmarks,
+            "truths": truths}
+
+
+def central_errors(model, person, result, k: int, which: str) -> np.ndarray:
+    """Distances (mm, scan frame) from the central true surface to a fit of scan k."""
+    fine = subdivide(person["truths"][k], model.faces)[0]
+    central = unit_directions(fine)[:, 2] > 0.5
+    points = POSES[k].apply(fine[central])
+    fit = result.fits[k]
+    if which == "generic":
+        return points_to_surface(points, fit.generic_pose.apply(fit.generic_vertices),
+                                 model.faces)
+    return points_to_surface(points, fit.pose.apply(fit.personalized_vertices),
+                             result.model.faces)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return face_model()
+
+
+@pytest.fixture(scope="module")
+def person(model):
+    return make_person(model)
+
+
+@pytest.fixture(scope="module")
+def fitted(model, person):
+    return personalize(model, person["scans"], person["landmarks"])
+
+
+def test_scan_in_metres_is_read_as_metres(person):
+    assert person["scans"][METRES].units == "m"
+    assert person["scans"][0].units == "mm"
+
+
+def test_pass2_recovers_the_scans_far_better_than_pass1(model, person, fitted):
+    for k in range(3):
+        generic = distance_summary(central_errors(model, person, fitted, k, "generic"))
+        personal = distance_summary(central_errors(model, person, fitted, k, "personalized"))
+        # Measured: generic 0.30-0.34 mm (the detail field), personalised 0.026-0.031 mm
+        # (the Charbonnier regulariser's pull), ratio ≈ 11; 0.12 mm and 5 leave 2-4x margins.
+        assert personal["rms"] < 0.12
+        assert generic["rms"] / personal["rms"] > 5.0
+    # The metrics the CLI reports agree: pass 2 is closer to every scan in both directions.
+    for fit in fitted.fits:
+        for side in ("scan_to_fit", "fit_to_scan"):
+            assert fit.metrics["personalized"][side]["rms"] < fit.metrics["generic"][side]["rms"]
+
+
+def test_personalized_model_is_the_person(model, person, fitted, tmp_path):
+    # Mean + U* with the fitted identity, neutral expression, against the true neutral person,
+    # compared in the neutral scan's frame (the model frame itself is only defined up to the
+    # similarity that all poses share).
+    truth = subdivide(model.instance(person["theta"]) + person["detail"], model.faces)[0]
+    central = POSES[0].apply(truth[unit_directions(truth)[:, 2] > 0.5])
+    fit = fitted.fits[0]
+    faces = fitted.model.faces
+
+    def rms_to(vertices):  # surface distance: vertices may slide along the surface
+        return np.sqrt(np.mean(points_to_surface(central, fit.pose.apply(vertices), faces) ** 2))
+
+    assert rms_to(fitted.model.instance(expression=fitted.expressions[0])) < 0.1  # 0.03 mm
+    # At ψ = 0 the model is the person up to the ψ ↔ U* split: a shift δ of every ψ_k with
+    # U* − Vδ leaves every instance unchanged, so only the weak priors place it. Measured:
+    # ψ_0 = (0.04, 0, 0.11, 0) instead of 0, i.e. 0.15 mm RMS, most of it at the smile blob.
+    assert rms_to(fitted.model.instance()) < 0.4
+    assert fitted.model.n_vertices == len(truth)  # the subdivided mesh
+    np.testing.assert_allclose(fitted.model.identity, fitted.identity)
+    # The generic identity model keeps the input mesh and has no offsets.
+    assert fitted.identity_model.n_vertices == model.n_vertices
+    np.testing.assert_array_equal(fitted.identity_model.mean, model.mean)
+    # Saveable and loadable as a model (what the CLI writes).
+    fitted.model.save(tmp_path / "personalized.npz")
+    again = load_model(tmp_path / "personalized.npz")
+    np.testing.assert_allclose(again.instance(), fitted.model.instance(), atol=1e-9)
+
+
+def test_poses_and_expressions_are_recovered(fitted):
+    # Relative poses are free of the shared model-frame gauge: compare scan k to scan 0.
+    # Measured: 0.017°, 2e-4 in scale, 0.09 mm; tolerances are ten times that.
+    for k in (1, 2):
+        fit = fitted.poses[k] @ fitted.poses[0].inverse()
+        true = POSES[k] @ POSES[0].inverse()
+        assert rotation_angle_deg(fit, true) < 0.2
+        assert fit.scale == pytest.approx(true.scale, rel=2e-3)
+        assert np.linalg.norm(fit.translation - true.translation) < 1.0
+    for k in range(3):
+        # Measured ≤ 1.1° and 0.6 % absolute (the gauge: a slightly rotated, scaled person).
+        assert rotation_angle_deg(fitted.poses[k], POSES[k]) < 2.5
+        assert fitted.poses[k].scale == pytest.approx(POSES[k].scale, rel=0.02)
+    # Expressions within 0.2 of the truth (measured ≤ 0.11: the ψ ↔ U* split, see above).
+    np.testing.assert_allclose(fitted.expressions, EXPRESSIONS, atol=0.2)
+
+
+def test_automatic_alignment_path(model):
+    # A milder identity: the automatic alignment starts from the model's mean shape.
+    person = make_person(model, identity_scale=0.5)
+    result = personalize(model, person["scans"])
+    for k in range(3):
+        generic = distance_summary(central_errors(model, person, result, k, "generic"))
+        personal = distance_summary(central_errors(model, person, result, k, "personalized"))
+        # Measured: generic 0.38-0.59 mm, personalised 0.12-0.33 mm (ratio 1.5-3.1).
+        assert personal["rms"] < 0.5
+        assert generic["rms"] / personal["rms"] > 1.3
+        assert rotation_angle_deg(result.poses[k], POSES[k]) < 5.0
+
+
+def test_masked_region_gets_no_data_weight(model):
+    patch_centre = np.array([0.5, 0.35, 1.0]) / np.linalg.norm([0.5, 0.35, 1.0])
+
+    def core(vertices):
+        # Well inside the "patch" region (radius 0.18): its rim still sees clean scan.
+        return np.linalg.norm(unit_directions(vertices) - patch_centre, axis=1) < 0.11
+
+    def garbage(vertices, faces):  # 5 mm of "hair" on every scan
+        return vertices + 5.0 * vertex_normals(vertices, faces) * core(vertices)[:, None]
+
+    person = make_person(model, garbage=garbage)
+    clean = make_person(model)
+    errors = {}
+    for label, exclude in (("kept", ()), ("excluded", ("patch",))):
+        result = personalize(model, person["scans"], person["landmarks"], **FAST,
+                             exclude_regions=exclude)
+        fit = result.fits[0]
+        vertices = fit.personalized_vertices[result.model.regions["patch"]]
+        vertices = vertices[core(vertices)]
+        errors[label] = points_to_surface(fit.pose.apply(vertices), clean["scans"][0].vertices,
+                                          clean["scans"][0].faces)
+    # Kept, the fit follows the garbage; excluded, U* there only follows the regulariser
+    # from the surroundings and the fit stays near the true surface.
+    assert np.median(errors["kept"]) > 3.0
+    assert np.median(errors["excluded"]) < 0.5
+    assert np.max(errors["excluded"]) < 1.5
+
+
+@pytest.mark.xfail(strict=True, raises=FittingError, reason=(
+    "undamped joint Gauss-Newton in (θ, ψ) diverges on a bilinear model in pass 1 (Hessian "
+    "eigenvalues reach 1e16 by iteration 3, then float32 Gram products make it indefinite: "
+    "'normal equations are singular'); see test_solver's multilinear tests"))
+def test_multilinear_model_path(model):
+    # A truly bilinear data tensor (an additive one makes the Tucker model degenerate).
+    rng = np.random.default_rng(8)
+    mix = rng.normal(size=(model.n_identity + model.n_expression, 4, 3))
+    basis = np.concatenate([model.identity_basis, model.expression_basis], axis=2)
+    core = np.einsum("vck,kie->vcie", basis, mix) / 2
+    thetas = rng.normal(size=(6, 4))
+    psis = np.vstack([[1.0, 0.0, 0.0], rng.normal(size=(4, 3))])
+    samples = model.mean[:, :, None, None] + np.einsum("vcie,ai,be->vcab", core, thetas, psis)
+    tucker = hosvd_model(samples, model.faces, ranks=(5, 4), landmarks=model.landmarks,
+                         regions=model.regions)
+    ids = np.array(tucker.metadata["training_identity_coefficients"])
+    exs = np.array(tucker.metadata["training_expression_coefficients"])
+    theta = ids[1] + 0.3 * (ids[2] - ids[1])
+    detail = person_detail(model, 2.0)
+    scans, landmarks, truths = [], [], []
+    for pose, e in zip(POSES, (0, 1, 3), strict=True):
+        truth = tucker.instance(theta, exs[e]) + detail
+        vertices, faces = subdivide(truth, model.faces)
+        scans.append(Scan.from_arrays(pose.apply(vertices), faces))
+        landmarks.append(pose.apply(truth[model.landmarks["ibug68"]]))
+        truths.append(truth)
+    result = personalize(tucker, scans, landmarks, **FAST)
+    assert result.model.kind == "multilinear"
+    person = {"truths": truths}
+    for k in range(3):
+        generic = distance_summary(central_errors(model, person, result, k, "generic"))
+        personal = distance_summary(central_errors(model, person, result, k, "personalized"))
+        assert personal["rms"] < 0.5 * generic["rms"]
+        assert personal["rms"] < 0.25
+
+
+# ----------------------------------------------------------------------------- bad inputs
+
+
+def write_ply(path, vertices, faces):
+    trimesh.Trimesh(vertices, faces, process=False).export(path)
+    return path
+
+
+COLLAPSE = ("the pose step (weighted Umeyama) has no scale bounds: pass 1 shrinks the model "
+            "onto a small patch of any surface (measured: scale 3.6e-4 on a plane, 0.14 on a "
+            "scan read in the wrong units) and no check rejects the result")
+
+
+@pytest.mark.xfail(strict=True, reason=COLLAPSE)
+def test_non_face_geometry_is_rejected_with_a_clear_message(model):
+    slab = trimesh.creation.box(extents=[300.0, 300.0, 2.0])  # a table top, not a face
+    scan = Scan.from_arrays(np.asarray(slab.vertices), np.asarray(slab.faces))
+    with pytest.raises(FittingError, match="face"):
+        personalize(model, [scan], **FAST)
+
+
+def test_wrong_explicit_units_are_warned_about(model, person, tmp_path, caplog):
+    path = write_ply(tmp_path / "neutral.ply", person["scans"][0].vertices,
+                     person["scans"][0].faces)
+    with caplog.at_level(logging.WARNING, logger="facefit"):
+        try:
+            personalize(model, [path], units="m", **FAST)  # a head 196 m across
+        except FacefitError:
+            pass  # refusing is fine too; the warning must come first either way
+    assert any("implausible" in r.getMessage() and "neutral.ply" in r.getMessage()
+               and r.levelno == logging.WARNING for r in caplog.records)
+
+
+@pytest.mark.xfail(strict=True, reason=COLLAPSE)
+def test_wrong_explicit_units_do_not_give_a_silently_shrunk_fit(model, person, tmp_path):
+    path = write_ply(tmp_path / "neutral.ply", person["scans"][0].vertices,
+                     person["scans"][0].faces)
+    try:
+        result = personalize(model, [path], units="m", **FAST)
+    except FittingError:
+        return
+    # Either refuse, or absorb the factor 1000 in the pose and fit the whole face.
+    assert result.poses[0].scale == pytest.approx(1e-3 * POSES[0].scale, rel=0.05)
+
+
+def test_one_empty_scan_among_good_ones_names_the_file(model, person, tmp_path):
+    good = [write_ply(tmp_path / f"scan{k}.ply", s.vertices, s.faces)
+            for k, s in enumerate(person["scans"][:2])]
+    empty = tmp_path / "broken_scan.ply"
+    empty.write_bytes(b"")
+    with pytest.raises(FileFormatError, match=r"broken_scan\.ply"):
+        personalize(model, [good[0], empty, good[1]], **FAST)
+
+
+def test_unknown_option_and_mismatched_landmarks_are_invalid_input(model, person):
+    with pytest.raises(InvalidInputError, match="pass3_iterations"):
+        personalize(model, person["scans"], pass3_iterations=2)
+    with pytest.raises(InvalidInputError, match="landmark"):
+        personalize(model, person["scans"], person["landmarks"][:2])
+    with pytest.raises(InvalidInputError):
+        personalize(model, [])
+
+
+# ----------------------------------------------------------------------------- real data
+
+
+def test_personalizes_a_real_bench_person(shared_data):
+    folder = shared_data / "bench" / "person011_0"
+    names = ["neutral", "smile"]
+    model = facefit.load_model("default")
+    result = personalize(model, [folder / f"{n}.ply" for n in names],
+                         [folder / f"{n}.lmk68.txt" for n in names], **FAST)
+    for name, fit in zip(names, result.fits, strict=True):
+        gt = np.load(folder / f"{name}.gt_narrow.npy") * fit.scan.to_mm
+        personal = distance_summary(points_to_surface(
+            gt, fit.pose.apply(fit.personalized_vertices), result.model.faces))
+        generic = distance_summary(points_to_surface(
+            gt, fit.generic_pose.apply(fit.generic_vertices), model.faces))
+        # Measured with these iteration counts: personalised 0.43 / 0.44 mm, generic
+        # 1.26 / 1.18 mm (ratios 2.9 / 2.7). 0.55 mm and 2.2 leave ~25 % for changes of
+        # platform BLAS and of the defaults; the issue's acceptance (0.5 mm, 2.5x, full
+        # iterations, four scans) is measured by benchmarks/bench_personalize.py.
+        assert personal["rms"] < 0.55, (name, personal)
+        assert generic["rms"] / personal["rms"] > 2.2, (name, generic, personal)

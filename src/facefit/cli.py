@@ -197,12 +197,13 @@ class _Progress:
         self.bar.update(self.tasks[stage], completed=done)
 
 
-def _landmark_list(landmarks: list[Path] | None, n_scans: int) -> list | None:
+def _landmark_list(landmarks: list[Path] | None, n_inputs: int, what: str = "scan"
+                   ) -> list | None:
     if not landmarks:
         return None
-    if len(landmarks) != n_scans:
-        raise FacefitError(f"got {len(landmarks)} --landmarks file(s) for {n_scans} scan(s); "
-                           f"give one per scan, in scan order")
+    if len(landmarks) != n_inputs:
+        raise FacefitError(f"got {len(landmarks)} --landmarks file(s) for {n_inputs} "
+                           f"{what}(s); give one per {what}, in {what} order")
     return [str(p) for p in landmarks]
 
 
@@ -280,7 +281,7 @@ def track_command(
     check_output_folder(output, marker="coefficients.csv")
     paths = expand_frames(frames)
     with _Progress() as progress:
-        result = track(model, paths, landmarks=_landmark_list(landmarks, len(paths)),
+        result = track(model, paths, landmarks=_landmark_list(landmarks, len(paths), "frame"),
                        units=units, progress=progress, temporal_weight=temporal_weight)
     write_tracking(result, output)
     table = Table("frame", "fit→scan RMS (mm)", "median (mm)", "main expressions")

@@ -247,20 +247,24 @@ def test_alternation_is_monotone_and_reaches_the_schur_geometry(model):
     assert np.all(np.diff(energies) <= 1e-7 * energies[0])
     assert np.all(energies >= e_exact * (1 - 1e-7))
     assert energies[-1] < energies[0]
-    # After the 8 sweeps pass 2 takes, the fitted surfaces equal the exact joint minimiser's
-    # to 0.02 mm (the 0.1 mm noise level of the targets is five times larger).
+    # After the 8 sweeps pass 2 takes, the fitted surfaces and the θ/U* split equal the exact
+    # joint minimiser's (the 0.1 mm noise level of the targets is 100 times larger).
     diff = np.linalg.norm(instances(model, *alternated) - instances(model, *exact), axis=2)
-    assert diff.max() < 0.02
-    assert (energies[-1] - e_exact) / e_exact < 1e-2
+    assert diff.max() < 1e-3
+    # U* and θ sit in a valley that only the weak priors shape: equal to 0.01 mm / 0.01.
+    np.testing.assert_allclose(alternated[2], exact[2], atol=1e-2)
+    np.testing.assert_allclose(alternated[0], exact[0], atol=1e-2)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "block alternation a ↔ U* converges linearly at ≈0.993 per sweep: the direction "
-    "(δθ, δU* = −U δθ) leaves every instance unchanged and only the priors and μ‖U*‖² "
-    "see it, so the θ/U* split (not the geometry) needs thousands of sweeps"))
 def test_alternation_energy_reaches_the_schur_energy(model):
-    energies, e_exact, _, _ = alternation_run(model, sweeps=40)
-    assert (energies[-1] - e_exact) / e_exact <= 1e-6
+    """What justifies alternation in pass 2: a few sweeps (with their gauge step) reach the
+    exact joint minimum. Without the gauge step the θ/ψ ↔ U* split converged at ≈0.993 per
+    sweep here (still 6e-4 above the minimum after 200 sweeps)."""
+    energies, e_exact, _, _ = alternation_run(model, sweeps=4)
+    assert np.all(np.diff(energies) <= 1e-7 * energies[0])
+    gaps = (energies - e_exact) / e_exact
+    assert abs(gaps[-1]) <= 1e-6  # measured: 7e-8 after 2 sweeps, -3.6e-9 (float32 Schur) after 3
+    assert gaps[0] > 1e-4  # pass 1's point is far from it: the sweeps did the work
 
 
 def test_stale_hessian_iterations_converge_to_the_exact_solution(model):

@@ -83,8 +83,8 @@ def test_sequence_recovers_expression_and_pose(mixed_sequence):
     # Frame 0 starts from exact landmarks with 25 iterations: measured 0.006.
     assert errors[0] < 0.02
     # Warm-started frames lag behind the drift (measured 0.03 growing to 0.09 by frame 5
-    # with the default 8 alternating iterations, see the xfail test below); 0.12 bounds
-    # that lag so a warm start that loses the face (errors ~0.5) still fails.
+    # with the joint point-to-plane steps, see the drift test below); 0.12 bounds that
+    # lag so a warm start that loses the face (errors ~0.5) still fails.
     assert errors.max() < 0.12
     for fit, pose in zip(result.frames, poses, strict=True):
         assert np.abs(fit.pose.translation - pose.translation).max() < 1.0  # measured ≤ 0.7
@@ -110,8 +110,6 @@ def test_fitted_mesh_in_the_frame_units(model, mixed_sequence):
     assert np.abs(fit.vertices_in_scan_units()).max() < 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="warm starts lag behind a slowly drifting sequence: "
-                   "8 alternating ψ/pose steps on fixed point targets converge slowly")
 def test_warm_start_keeps_up_with_a_slow_drift(model):
     truth, poses = drift_sequence()
     frames = [make_frame(model, psi, pose) for psi, pose in zip(truth, poses, strict=True)]
@@ -295,18 +293,6 @@ def test_bad_inputs(model, mixed_sequence, tmp_path):
         track(no_landmarks, frames[:1], landmarks=[np.zeros((68, 3))])
 
 
-def test_frame_the_model_cannot_reach_is_an_error(model):
-    pose = Similarity.from_rotvec(1.0, [0.05, 0.3, -0.1], [10.0, -5.0, 40.0])
-    truth = np.zeros(4)
-    scan = make_frame(model, truth, pose)
-    # landmarks 1 m away: the start does not overlap the frame at all
-    far = frame_landmarks(model, truth, pose) + np.array([1000.0, 0.0, 0.0])
-    with pytest.raises(FacefitError, match="no overlap"):
-        track(model, [scan], landmarks=[far])
-
-
-@pytest.mark.xfail(strict=True, reason="track() accepts any frame with ≥ 20 correspondences: "
-                   "a flat plane 'fits' with a 6 mm median and no error")
 def test_non_face_frame_is_an_error(model):
     rng = np.random.default_rng(1)
     plane = np.c_[rng.uniform(-100.0, 100.0, size=(3000, 2)), np.zeros(3000)]

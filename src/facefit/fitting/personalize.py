@@ -63,6 +63,17 @@ DEFAULT_EXCLUDED_REGIONS = (
 
 ProgressCallback = Callable[[str, int, int], None]
 
+#: How far the fit may move a scan's pose scale from its initial alignment (a factor).
+SCALE_FREEDOM = 1.25
+
+#: Fewest model face vertices (as a fraction of the unmasked ones) that must find the scan
+#: at the end of pass 1 for the scan to count as a face the model overlaps.
+MIN_OVERLAP = 0.25
+
+#: Largest ratio between a scan's size (in the model frame) and the model's, either way: a
+#: head scan with shoulders and hair stays well inside it, a wrong unit does not.
+MAX_SIZE_RATIO = 6.0
+
 #: The dense Hessian in (θ, ψ) is the costliest piece of an outer iteration and changes
 #: little from one to the next; it is rebuilt on the first two iterations of a pass and then
 #: every third (the steps always use the exact current gradient, see ``solve_coefficients``).
@@ -222,6 +233,7 @@ class _ScanState:
     landmarks: np.ndarray | None        # (L, 3) scan frame mm
     landmark_ids: np.ndarray | None     # (L,) model vertex ids
     expression: np.ndarray
+    scale_bounds: tuple[float, float] = (0.0, np.inf)
     last: Correspondences | None = None
 
 
@@ -246,7 +258,7 @@ def _landmark_pairs(model: FaceModel, scan: Scan, landmarks) -> tuple[np.ndarray
                                 f"'ibug68' landmark set")
     rows = landmark_rows(len(points))
     ids = model.landmarks["ibug68"][rows]
-    defined = ids >= 0
+    defined = (ids >= 0) & np.all(np.isfinite(points), axis=1)  # inactive .pp points are NaN
     return points[defined] * scan.to_mm, ids[defined]
 
 
@@ -309,6 +321,25 @@ class _Fitter:
             self._constant_jacobians = result
         return result
 
+    def _step_bounds(self, it: int, identity: np.ndarray, expressions: np.ndarray
+                     ) -> CoefficientBounds:
+        """Bounds of one step; for a multilinear model, alternately pin ``ψ`` and ``θ``.
+
+        A multilinear instance is bilinear in ``(θ, ψ)``: a joint Gauss–Newton step
+        overshoots, but with one block fixed the instance is exactly linear in the other,
+        so each half-step is an exact minimisation and the energy cannot increase.
+        """
+        if self.model.kind == "linear":
+            return self.bounds
+        n_id = len(identity)
+        stacked = np.concatenate([identity, expressions.ravel()])
+        pin = np.zeros(stacked.size, dtype=bool)
+        if it % 2 == 0:
+            pin[n_id:] = True   # identity step: expressions pinned
+        else:
+            pin[:n_id] = True   # expression step: identity pinned
+        return dataclasses.replace(self.bounds, pinned=np.where(pin, stacked, np.nan))
+
     def instance(self, identity, expression, offsets):
         m = self.model.instance(identity, expression)
         return m if offsets is None else m + offsets
@@ -345,24 +376,26 @@ class _Fitter:
                     offset=offset, jacobians=jac, targets=targets, weights=o.data_weight * weights,
                     regularizer_weights=0.5 * o.regularizer_weight
                     * charbonnier_weights(residual, epsilon)))
-            if it < 2 or it % HESSIAN_REFRESH == 0:
-                hessian = coefficient_hessian(terms, self.bounds)
             current = np.stack([s.expression for s in self.states])
+            bounds = self._step_bounds(it, identity, current)
+            if it < 2 or it % HESSIAN_REFRESH == 0 or self.model.kind != "linear":
+                hessian = coefficient_hessian(terms, bounds)
             if with_offsets:
                 identity, expressions, offsets = alternate_coefficients_and_offsets(
-                    terms, self.operator, self.model.mean, self.bounds, offsets,
+                    terms, self.operator, self.model.mean, bounds, offsets,
                     offset_weight=o.offset_weight, hessian=hessian, identity=identity,
                     expressions=current)
             else:
                 identity, expressions = solve_coefficients(
-                    terms, self.operator, self.model.mean, self.bounds, offsets=offsets,
+                    terms, self.operator, self.model.mean, bounds, offsets=offsets,
                     hessian=hessian, identity=identity, expressions=current)
             for state, psi, (weights, s_targets) in zip(self.states, expressions, scan_targets,
                                                         strict=True):
                 state.expression = psi
                 m = self.instance(identity, psi, offsets)
                 ok = weights > 0
-                state.pose = umeyama(m[ok], s_targets[ok], weights[ok])
+                state.pose = umeyama(m[ok], s_targets[ok], weights[ok],
+                                     scale_bounds=state.scale_bounds)
             record = {
                 "pass": label, "iteration": it + 1, "threshold_mm": max_distance,
                 "median_distance_mm": [float(np.median(s.last.distance[s.last.weights > 0]))
@@ -402,6 +435,28 @@ def _automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: st
                                  model_weights=_alignment_weights(model), index=index)
     log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
     return result.transform.inverse()
+
+
+def _check_overlap(model: FaceModel, fitter: _Fitter) -> None:
+    """Raise when, after pass 1, a scan covers too little of the model's face."""
+    face = np.zeros(model.n_vertices, dtype=bool)
+    face[model.regions.get("face", np.arange(model.n_vertices))] = True
+    face &= fitter.candidates
+    model_size = float(np.linalg.norm(np.ptp(model.mean, axis=0)))
+    for state in fitter.states:
+        size = float(np.linalg.norm(np.ptp(state.scan.vertices, axis=0))) / state.pose.scale
+        if not 1 / MAX_SIZE_RATIO < size / model_size < MAX_SIZE_RATIO:
+            raise FittingError(
+                f"{state.scan.path or state.name}: after alignment the scan is "
+                f"{size / model_size:.3g} times the model's size; it is not a head scan in "
+                f"the given units ({state.scan.units}) — check the file and --units")
+        covered = float(np.mean(state.last.weights[face] > 0))
+        if covered < MIN_OVERLAP:
+            where = state.scan.path or state.name
+            raise FittingError(
+                f"{where}: after fitting, only {covered:.0%} of the model's face lies on the "
+                f"scan (need {MIN_OVERLAP:.0%}); it does not look like a face scan in the "
+                f"given units ({state.scan.units}) — check the file, --units and landmarks")
 
 
 @single_threaded_blas
@@ -459,8 +514,12 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
             poses[k] = _landmark_pose(model, _scan_landmarks_for_alignment(scan, landmarks[k]))
         else:
             poses[k] = _automatic_pose(model, scan, indices[k], names[k])
+    # the fit may correct the initial scale, not shrink the model onto a patch of the scan
     states = [_ScanState(names[k], loaded[k], indices[k], poses[k], lm_points[k], lm_ids[k],
-                         model.expression_vector()) for k in range(len(loaded))]
+                         model.expression_vector(),
+                         scale_bounds=(poses[k].scale / SCALE_FREEDOM,
+                                       poses[k].scale * SCALE_FREEDOM))
+              for k in range(len(loaded))]
     timings["align"] = time.perf_counter() - t0
 
     # Pass 1: identity and expressions on the generic model.
@@ -473,6 +532,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     identity, _ = fitter.run(model.identity_vector(), None, iterations=n1, with_offsets=False,
                              landmark_schedule=landmark_schedule, label="pass 1")
+    _check_overlap(model, fitter)
     identity_1 = identity.copy()
     generic = [(s.pose, s.expression.copy(), model.instance(identity, s.expression))
                for s in states]

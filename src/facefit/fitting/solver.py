@@ -66,6 +66,17 @@ class Jacobians:
         return tuple(a.astype(np.float32) for a in (
             self.identity, self.identity_detail, self.expression, self.expression_detail))
 
+    @functools.cached_property
+    def basis(self) -> np.ndarray:
+        """``B = [J_θ | J_ψ]`` as a ``(3N, n_id + n_ex)`` matrix."""
+        n = self.identity.shape[0]
+        return np.concatenate([self.identity, self.expression], axis=2).reshape(3 * n, -1)
+
+    @functools.cached_property
+    def basis_gram(self) -> np.ndarray:
+        """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)``, float64 (once per pass for a linear model)."""
+        return self.basis.T @ self.basis
+
 
 @dataclasses.dataclass
 class ScanTerms:
@@ -126,6 +137,9 @@ class CoefficientBounds:
     identity_lower, identity_upper : (n_id,)
     expression_lower, expression_upper : (n_ex,)
         Bounds on ``θ`` and on every ``ψ_k``.
+    pinned : (n_id + K n_ex,), optional
+        Stacked values to hold fixed for a step (NaN: free), e.g. one block of a bilinear
+        model.
     """
 
     identity_precision: np.ndarray
@@ -134,14 +148,19 @@ class CoefficientBounds:
     identity_upper: np.ndarray
     expression_lower: np.ndarray
     expression_upper: np.ndarray
+    pinned: np.ndarray | None = None
 
     def stacked(self, n_scans: int):
         """``(precision, lower, upper)`` each ``(n_id + K n_ex,)`` for ``K`` scans."""
         def stack(a, b):
             return np.concatenate([a, np.tile(b, n_scans)])
-        return (stack(self.identity_precision, self.expression_precision),
-                stack(self.identity_lower, self.expression_lower),
-                stack(self.identity_upper, self.expression_upper))
+        lower = stack(self.identity_lower, self.expression_lower)
+        upper = stack(self.identity_upper, self.expression_upper)
+        if self.pinned is not None:
+            fixed = np.isfinite(self.pinned)
+            lower = np.where(fixed, self.pinned, lower)
+            upper = np.where(fixed, self.pinned, upper)
+        return stack(self.identity_precision, self.expression_precision), lower, upper
 
 
 def _residuals(t: ScanTerms, operator: sp.csr_matrix, mean: np.ndarray,
@@ -507,9 +526,11 @@ def alternate_coefficients_and_offsets(terms: list[ScanTerms], operator: sp.csr_
     """Pass-2 step by block coordinate descent: ``a`` with ``U*`` fixed, then ``U*``, then ``a``.
 
     Each half-step is an exact minimisation of the same convex quadratic as
-    :func:`solve_coefficients_and_offsets`, so the energy never increases and the sweeps
-    converge to the joint minimiser (block Gauss–Seidel on an SPD system); the test suite
-    checks that they reach the Schur solution's energy. Inside the outer loop, where the
+    :func:`solve_coefficients_and_offsets`, so the energy never increases. Plain block
+    Gauss–Seidel would crawl along the directions that trade ``θ``/``ψ`` for ``U*`` without
+    changing any instance; every sweep therefore ends with an exact step along them
+    (:func:`_gauge_step`), and the sweeps reach the Schur solution's energy in a few
+    iterations for a linear model (checked by the test suite). Inside the outer loop, where the
     correspondences change every iteration anyway, one sweep per iteration is enough, and a
     sweep costs one ``N × N`` factorisation with 3 right-hand sides plus two small dense
     solves, instead of ``3P`` right-hand sides.
@@ -543,7 +564,39 @@ def alternate_coefficients_and_offsets(terms: list[ScanTerms], operator: sp.csr_
     for _ in range(sweeps):
         offsets = solve(_offset_rhs(terms, operator, mean, identity, expressions))
         identity, expressions = coefficient_step(offsets, identity, expressions)
+        identity, expressions, offsets = _gauge_step(terms, bounds, identity, expressions,
+                                                     offsets, offset_weight)
     return identity, expressions, offsets
+
+
+def _gauge_step(terms, bounds, identity, expressions, offsets, offset_weight):
+    """Exact minimisation along the directions that leave every instance unchanged.
+
+    With one Jacobian for all scans (a linear model), ``θ + α``, every ``ψ_k + β`` and
+    ``U* − J_θ α − J_ψ β`` give the same instances: only the priors and ``μ‖U*‖²`` see
+    ``(α, β)``, so block alternation alone moves along it at a rate of ~0.99 per sweep (the
+    θ/ψ ↔ U* split, not the geometry). Minimising over ``(α, β)`` exactly, a bounded
+    ``(n_id + n_ex)``-sized problem, makes the sweeps reach the joint minimiser in a few
+    iterations (see the convergence test). Skipped for per-scan Jacobians (multilinear).
+    """
+    jac = terms[0].jacobians
+    if not all(t.jacobians is jac for t in terms):
+        return identity, expressions, offsets
+    n_id, n_scans = len(identity), len(terms)
+    precision = np.concatenate([bounds.identity_precision,
+                                n_scans * bounds.expression_precision])
+    hessian = offset_weight * jac.basis_gram
+    hessian[np.diag_indices_from(hessian)] += precision
+    gradient = offset_weight * (jac.basis.T @ offsets.reshape(-1)) - np.concatenate(
+        [bounds.identity_precision * identity,
+         bounds.expression_precision * np.sum(expressions, axis=0)])
+    lower = np.concatenate([bounds.identity_lower - identity,
+                            np.max(bounds.expression_lower - expressions, axis=0)])
+    upper = np.concatenate([bounds.identity_upper - identity,
+                            np.min(bounds.expression_upper - expressions, axis=0)])
+    step = solve_bounded_quadratic(hessian, gradient, lower, np.maximum(upper, lower))
+    offsets = offsets - (jac.basis @ step).reshape(offsets.shape)
+    return identity + step[:n_id], expressions + step[n_id:], offsets
 
 
 def quadratic_energy(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.ndarray,

@@ -24,9 +24,11 @@ from os import PathLike
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
 
 from facefit._threads import single_threaded_blas
-from facefit.errors import FacefitError, InvalidInputError
+from facefit.errors import FacefitError, FittingError, InvalidInputError
 from facefit.fitting.correspondences import candidate_mask, find_correspondences
 from facefit.fitting.metrics import distance_summary, fit_to_scan_distances
 from facefit.fitting.personalize import DEFAULT_EXCLUDED_REGIONS
@@ -38,11 +40,16 @@ from facefit.geometry.alignment import (
     read_landmarks,
 )
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.scan import Scan, load_scan, vertex_normals
-from facefit.geometry.transforms import Similarity, umeyama
+from facefit.geometry.scan import Scan, load_scan
+from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
 log = logging.getLogger(__name__)
+
+#: A frame counts as fitted when the median model-to-frame distance is at most this (mm)
+#: and this fraction of the face's data vertices found the frame; faces fit at 0.3–0.5 mm.
+MAX_MEDIAN_MM = 3.0
+MIN_ACCEPTED = 0.3
 
 SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".xyz")
 
@@ -75,8 +82,8 @@ class TrackOptions:
         Model regions without data.
     """
 
-    iterations: int = 8
-    initial_iterations: int = 25
+    iterations: int = 4
+    initial_iterations: int = 15
     temporal_weight: float = 0.0
     expression_prior_weight: float = 1.0
     max_vertices: int = 4000
@@ -184,7 +191,12 @@ def _data_subset(model: FaceModel, candidates: np.ndarray, max_vertices: int) ->
 
 
 class _FrameTracker:
-    """Fixed data of a tracking run: the identity part, the expression Jacobian, priors."""
+    """Fixed data of a tracking run: the identity part, the expression Jacobian, priors.
+
+    Only an even subset of the face vertices carries data; their normals come from the
+    one-ring triangles through a precomputed sparse incidence matrix, so a step never
+    touches the rest of the mesh.
+    """
 
     def __init__(self, model: FaceModel, options: TrackOptions):
         self.model = model
@@ -195,31 +207,61 @@ class _FrameTracker:
         self.base = model.instance(model.identity, neutral) - self.jacobian @ neutral
         self.candidates = candidate_mask(model, options.exclude_regions)
         self.subset = _data_subset(model, self.candidates, options.max_vertices)
+        self.sub_base = self.base[self.subset]
         self.sub_jacobian = self.jacobian[self.subset]
         self.sub_candidates = np.ones(len(self.subset), dtype=bool)
         prior = model.expression_prior
         self.precision = options.expression_prior_weight * 1e-2 * (
             1.0 + np.where(np.isfinite(prior.sigma), 1.0 / prior.sigma**2, 0.0))
         self.lower, self.upper = prior.lower, prior.upper
+        # triangles around the subset, in local vertex numbering, and their incidence
+        member = np.zeros(model.n_vertices, dtype=bool)
+        member[self.subset] = True
+        ring = model.faces[member[model.faces].any(axis=1)]
+        ring_vertices, local = np.unique(ring, return_inverse=True)
+        self.ring_faces = local.reshape(-1, 3)
+        self.ring_base = self.base[ring_vertices]
+        self.ring_jacobian = self.jacobian[ring_vertices]
+        position = np.full(model.n_vertices, -1)
+        position[self.subset] = np.arange(len(self.subset))
+        rows = position[ring].ravel()
+        cols = np.repeat(np.arange(len(ring)), 3)
+        keep = rows >= 0
+        self.incidence = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])),
+                                       shape=(len(self.subset), len(ring)))
 
     def instance(self, psi: np.ndarray) -> np.ndarray:
         return self.base + self.jacobian @ psi
 
+    def subset_normals(self, psi: np.ndarray) -> np.ndarray:
+        """Area-weighted unit normals ``(S, 3)`` of the data subset for expression ``psi``."""
+        v = self.ring_base + self.ring_jacobian @ psi
+        f = self.ring_faces
+        cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        n = self.incidence @ cross
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
     def fit(self, index: ClosestPoints, scan: Scan, pose: Similarity, psi: np.ndarray,
             previous: np.ndarray | None, iterations: int):
-        """Outer iterations on one frame.
+        """Joint Gauss–Newton on (pose increment, ψ), point-to-plane, bounded ψ.
+
+        Each iteration linearises ``P(m(ψ))`` around the current pose with a small
+        similarity ``U(y) = (1 + σ) R(ω)(y − c) + c + τ`` about the centroid ``c`` of the
+        matched points and solves for ``(ω, τ, σ, ψ)`` at once; alternating ψ and pose
+        steps converge far more slowly along a moving face.
 
         Returns ``(pose, psi, median distance (mm), accepted fraction of the data subset)``;
         the median is ``inf`` when this start does not overlap the frame.
         """
         o = self.options
-        n_sub = len(self.subset)
-        k = self.jacobian.shape[2]
-        median = np.inf
+        k = self.sub_jacobian.shape[2]
+        median, accepted = np.inf, 0.0
+        prior = np.r_[np.full(7, 1e-6), self.precision]
+        lower = np.r_[np.full(7, -np.inf), self.lower]
+        upper = np.r_[np.full(7, np.inf), self.upper]
         for it in range(iterations):
-            full = self.instance(psi)
-            normals = vertex_normals(full, self.model.faces)[self.subset]
-            points = full[self.subset]
+            normals = self.subset_normals(psi)
+            points = self.sub_base + self.sub_jacobian @ psi
             max_distance = o.max_distance[0] * (o.max_distance[1] / o.max_distance[0]) ** (
                 it / max(iterations - 1, 1))
             corr = find_correspondences(points, normals, pose, index,
@@ -227,21 +269,33 @@ class _FrameTracker:
                                         max_distance=max_distance,
                                         max_angle_deg=o.max_angle_deg,
                                         unsigned_normals=scan.is_point_cloud)
-            w = corr.weights
+            ok = corr.weights > 0
             if corr.n_accepted < 20:  # this start does not overlap the frame
                 return pose, psi, np.inf, 0.0
-            median = float(np.median(corr.distance[w > 0]))
-            rows = (np.sqrt(w)[:, None, None] * self.sub_jacobian).reshape(3 * n_sub, k)
-            hessian = rows.T @ rows + np.diag(self.precision)
-            residual = (w[:, None] * (corr.targets - self.base[self.subset])).reshape(-1)
-            gradient = self.sub_jacobian.reshape(3 * n_sub, k).T @ residual
+            median = float(np.median(corr.distance[ok]))
+            accepted = corr.n_accepted / len(self.subset)
+            rotation, scale = pose.rotation, pose.scale
+            moved = pose.apply(points[ok])
+            n = normals[ok] @ rotation.T
+            centre = moved.mean(axis=0)
+            offset = moved - centre
+            rows = np.concatenate([
+                np.cross(offset, n), n, np.einsum("ij,ij->i", n, offset)[:, None],
+                scale * np.einsum("ic,cd,idk->ik", n, rotation, self.sub_jacobian[ok])], axis=1)
+            rhs = np.einsum("ij,ij->i", n, corr.scan_targets[ok]
+                            - (scale * self.sub_base[ok] @ rotation.T + pose.translation))
+            hessian = rows.T @ rows
+            gradient = rows.T @ rhs
+            hessian[np.diag_indices_from(hessian)] += prior
             if previous is not None and o.temporal_weight > 0:
-                hessian[np.diag_indices(k)] += o.temporal_weight
-                gradient += o.temporal_weight * previous
-            psi = solve_bounded_quadratic(hessian, gradient, self.lower, self.upper)
-            ok = w > 0
-            pose = umeyama(self.instance(psi)[self.subset][ok], corr.scan_targets[ok], w[ok])
-        return pose, psi, median, corr.n_accepted / n_sub
+                hessian[7 + np.arange(k), 7 + np.arange(k)] += o.temporal_weight
+                gradient[7:] += o.temporal_weight * previous
+            step = solve_bounded_quadratic(hessian, gradient, lower, upper)
+            psi = step[7:]
+            spin = Rotation.from_rotvec(step[:3]).as_matrix()
+            grow = float(np.exp(step[6]))  # = 1 + σ to first order, never negative
+            pose = Similarity(grow, spin, centre + step[3:6] - grow * spin @ centre).compose(pose)
+        return pose, psi, median, accepted
 
 
 def _landmarks_for(landmarks, k: int):
@@ -286,8 +340,8 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
     opts = TrackOptions.from_kwargs(**options)
     if not isinstance(model, FaceModel):
         model = load_model(model)
-    items = [f for f in frames if isinstance(f, Scan)]
-    sources = list(frames) if items else expand_frames(frames)
+    frames = list(frames)
+    sources = frames if any(isinstance(f, Scan) for f in frames) else expand_frames(frames)
     if not sources:
         raise InvalidInputError("track needs at least one frame, got none")
     if landmarks is not None and len(landmarks) != len(sources):
@@ -316,12 +370,15 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
                 or accepted < 0.5):
             reinitialised = True
             start = _initial_frame_pose(model, scan, frame_landmarks)
+            # a fresh start is a new take: no temporal pull towards the previous frame
             pose_w, psi_w, median, accepted = tracker.fit(
-                index, scan, start, model.expression_vector(), previous,
+                index, scan, start, model.expression_vector(), None,
                 opts.initial_iterations)
-        if not np.isfinite(median):
-            raise FacefitError(f"{scan.path or name}: the model found no overlap with this "
-                               f"frame; is it a face, in the given units?")
+        if not (median <= MAX_MEDIAN_MM and accepted >= MIN_ACCEPTED):
+            raise FittingError(
+                f"{scan.path or name}: the model does not fit this frame (median distance "
+                f"{median:.2f} mm, {accepted:.0%} of the face matched; need ≤ {MAX_MEDIAN_MM} "
+                f"mm and ≥ {MIN_ACCEPTED:.0%}); is it a face, in the given units?")
         pose, psi = pose_w, psi_w
         vertices = tracker.instance(psi)
         errors = fit_to_scan_distances(index, pose.apply(vertices), tracker.candidates)

@@ -154,6 +154,7 @@ def umeyama(
     weights: np.ndarray | None = None,
     *,
     with_scale: bool = True,
+    scale_bounds: tuple[float, float] | None = None,
 ) -> Similarity:
     """Weighted least-squares similarity mapping ``source`` onto ``target`` (Umeyama 1991).
 
@@ -167,6 +168,10 @@ def umeyama(
         Non-negative weights; at least three must be positive.
     with_scale : bool
         Estimate the scale; otherwise it is fixed to 1 (rigid).
+    scale_bounds : (float, float), optional
+        Keep the scale in ``[low, high]``. The optimal rotation does not depend on the
+        scale and the energy is quadratic in it, so clipping gives the exact constrained
+        optimum.
 
     Returns
     -------
@@ -203,6 +208,8 @@ def umeyama(
         scale = float((d * sign).sum() / var_x)
         if scale <= 0:
             raise InvalidInputError("degenerate correspondences: estimated scale is not positive")
+        if scale_bounds is not None:
+            scale = float(np.clip(scale, *scale_bounds))
     else:
         scale = 1.0
     translation = my - scale * (rotation @ mx)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.linalg as la
@@ -414,17 +416,24 @@ def test_multilinear_block_gauss_newton_converges(multilinear):
     assert error() < 1e-2 * start
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "an undamped joint Gauss-Newton step in (θ, ψ) overshoots on a bilinear model (the "
-    "error jumps 15.7 → 25 → 47 mm before wandering): multilinear fits need damping "
-    "(trust region / Levenberg-Marquardt) or block steps"))
-def test_multilinear_joint_gauss_newton_steps_never_increase_the_energy(multilinear):
+def test_multilinear_block_steps_never_increase_the_energy(multilinear):
+    # What personalisation does for a bilinear model: alternately pin ψ and θ through
+    # CoefficientBounds.pinned. With one block fixed the instance is exactly linear in the
+    # other, so each step is an exact minimisation and the true energy cannot rise (a joint
+    # Gauss-Newton step overshoots here: 15.7 → 25 → 47 mm).
     model, op, targets, bounds = multilinear
     identity = model.identity.copy()
     expressions = np.stack([model.neutral_expression] * 2)
     energies = [true_energy(model, op, targets, bounds, identity, expressions)]
-    for _ in range(8):
+    for step in range(12):
         terms = multilinear_terms(model, op, targets, identity, expressions)
-        identity, expressions = solve_coefficients(terms, op, model.mean, bounds)
+        stacked = np.concatenate([identity, expressions.ravel()])
+        pin = np.zeros(stacked.size, dtype=bool)
+        pin[len(identity):] = step % 2 == 0
+        pin[:len(identity)] = step % 2 == 1
+        pinned = dataclasses.replace(bounds, pinned=np.where(pin, stacked, np.nan))
+        identity, expressions = solve_coefficients(terms, op, model.mean, pinned)
         energies.append(true_energy(model, op, targets, bounds, identity, expressions))
-    assert np.all(np.diff(energies) <= 0)
+    # 1e-9 relative: the float32 Gram products of the Hessian, nothing else
+    assert np.all(np.diff(energies) <= 1e-9 * energies[0])
+    assert energies[-1] < 0.5 * energies[0]

@@ -19,10 +19,10 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from os import PathLike
-from pathlib import Path
 
 import numpy as np
 
+from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import (
@@ -31,6 +31,7 @@ from facefit.fitting.correspondences import (
     find_correspondences,
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
+from facefit.fitting.initialization import automatic_pose, landmark_pose
 from facefit.fitting.metrics import (
     distance_summary,
     fit_to_scan_distances,
@@ -45,8 +46,7 @@ from facefit.fitting.solver import (
     solve_coefficients,
 )
 from facefit.geometry.alignment import (
-    align_automatically,
-    align_from_landmarks,
+    landmark_rows,
     read_landmarks,
 )
 from facefit.geometry.closest import ClosestPoints
@@ -81,7 +81,7 @@ HESSIAN_REFRESH = 3
 
 
 @dataclasses.dataclass(frozen=True)
-class PersonalizeOptions:
+class PersonalizeOptions(KeywordOptions):
     """Options of :func:`personalize`; every default works on the bench data untuned.
 
     Attributes
@@ -119,8 +119,8 @@ class PersonalizeOptions:
         Model regions without data correspondences.
     """
 
-    pass1_iterations: int = 12
-    pass2_iterations: int = 8
+    pass1_iterations: int = 10
+    pass2_iterations: int = 6
     subdivide: int = 1
     data_weight: float = 1.0
     regularizer_weight: float = 0.5
@@ -134,14 +134,6 @@ class PersonalizeOptions:
     max_angle_deg: float = 60.0
     exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
 
-    @classmethod
-    def from_kwargs(cls, **options) -> PersonalizeOptions:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(options) - names)
-        if unknown:
-            raise InvalidInputError(f"unknown option(s) {unknown}; valid options: "
-                                    f"{sorted(names)}")
-        return cls(**options)
 
 
 @dataclasses.dataclass
@@ -245,21 +237,22 @@ def _scan_name(scan: Scan, position: int) -> str:
     return scan.path.stem if scan.path is not None else f"scan{position:02d}"
 
 
-def _landmark_pairs(model: FaceModel, scan: Scan, landmarks) -> tuple[np.ndarray, np.ndarray]:
-    """Scan landmarks ``(L, 3)`` in mm and their model vertex ids ``(L,)``."""
-    from facefit.geometry.alignment import landmark_rows
-
+def _scan_landmarks(scan: Scan, landmarks) -> np.ndarray:
+    """Scan landmarks ``(L, 3)`` in mm, in file row order (68 or 51 rows), from a file or
+    an array in the scan's units."""
     if isinstance(landmarks, (str, PathLike)):
-        points = read_landmarks(landmarks)
-    else:
-        points = np.asarray(landmarks, dtype=np.float64)
+        return read_landmarks(landmarks) * scan.to_mm
+    return np.asarray(landmarks, dtype=np.float64) * scan.to_mm
+
+
+def _landmark_pairs(model: FaceModel, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The defined scan landmarks ``(L', 3)`` and their model vertex ids ``(L',)``."""
     if "ibug68" not in model.landmarks:
         raise InvalidInputError(f"landmarks were given but model {model.name!r} has no "
                                 f"'ibug68' landmark set")
-    rows = landmark_rows(len(points))
-    ids = model.landmarks["ibug68"][rows]
+    ids = model.landmarks["ibug68"][landmark_rows(len(points))]
     defined = (ids >= 0) & np.all(np.isfinite(points), axis=1)  # inactive .pp points are NaN
-    return points[defined] * scan.to_mm, ids[defined]
+    return points[defined], ids[defined]
 
 
 def _combine_landmarks(corr: Correspondences, state: _ScanState, weight: float):
@@ -410,33 +403,6 @@ class _Fitter:
         return identity, offsets
 
 
-#: Model regions the automatic alignment matches: the whole head but the cut neck and the
-#: cavities. Matching the face alone lets an open mouth or a raised brow pull the face
-#: onto the wrong part of a head scan (measured on the bench scans).
-ALIGNMENT_REGIONS = ("face", "ears", "scalp")
-
-
-def _alignment_weights(model: FaceModel) -> np.ndarray:
-    weights = np.zeros(model.n_vertices)
-    for name in ALIGNMENT_REGIONS:
-        weights[model.regions.get(name, [])] = 1.0
-    return weights if weights.any() else np.ones(model.n_vertices)
-
-
-def _landmark_pose(model: FaceModel, landmarks: np.ndarray) -> Similarity:
-    """Model → scan similarity from scan landmarks ``(L, 3)`` (mm)."""
-    return align_from_landmarks(landmarks, model.instance(), model.landmarks["ibug68"]).inverse()
-
-
-def _automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str
-                    ) -> Similarity:
-    """Model → scan similarity without landmarks (pass 1 then refines it)."""
-    result = align_automatically(scan, model.instance(), model.faces,
-                                 model_weights=_alignment_weights(model), index=index)
-    log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
-    return result.transform.inverse()
-
-
 def _check_overlap(model: FaceModel, fitter: _Fitter) -> None:
     """Raise when, after pass 1, a scan covers too little of the model's face."""
     face = np.zeros(model.n_vertices, dtype=bool)
@@ -510,10 +476,11 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     poses: list = [None] * len(loaded)
     for k, scan in enumerate(loaded):
         if landmarks is not None and landmarks[k] is not None:
-            lm_points[k], lm_ids[k] = _landmark_pairs(model, scan, landmarks[k])
-            poses[k] = _landmark_pose(model, _scan_landmarks_for_alignment(scan, landmarks[k]))
+            points = _scan_landmarks(scan, landmarks[k])
+            lm_points[k], lm_ids[k] = _landmark_pairs(model, points)
+            poses[k] = landmark_pose(model, points)
         else:
-            poses[k] = _automatic_pose(model, scan, indices[k], names[k])
+            poses[k] = automatic_pose(model, scan, indices[k], names[k])
     # the fit may correct the initial scale, not shrink the model onto a patch of the scan
     states = [_ScanState(names[k], loaded[k], indices[k], poses[k], lm_points[k], lm_ids[k],
                          model.expression_vector(),
@@ -578,12 +545,3 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         expressions=np.stack([s.expression for s in states]),
         poses=[s.pose for s in states], offsets=offsets, fits=fits, timings=timings,
         options=opts, history=fitter.history + fitter2.history)
-
-
-def _scan_landmarks_for_alignment(scan: Scan, landmarks) -> np.ndarray:
-    """Scan landmarks ``(L, 3)`` in mm, in file row order (68 or 51 rows)."""
-    if isinstance(landmarks, (str, PathLike, Path)):
-        points = read_landmarks(landmarks)
-    else:
-        points = np.asarray(landmarks, dtype=np.float64)
-    return points * scan.to_mm

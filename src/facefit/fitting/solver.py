@@ -74,8 +74,9 @@ class Jacobians:
 
     @functools.cached_property
     def basis_gram(self) -> np.ndarray:
-        """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)``, float64 (once per pass for a linear model)."""
-        return self.basis.T @ self.basis
+        """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)`` (once per pass for a linear model)."""
+        single = self.basis.astype(np.float32)  # see _weighted: float32 Gram, float64 solve
+        return (single.T @ single).astype(np.float64)
 
 
 @dataclasses.dataclass

@@ -27,15 +27,15 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
+from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FacefitError, FittingError, InvalidInputError
 from facefit.fitting.correspondences import candidate_mask, find_correspondences
+from facefit.fitting.initialization import automatic_pose, landmark_pose
 from facefit.fitting.metrics import distance_summary, fit_to_scan_distances
 from facefit.fitting.personalize import DEFAULT_EXCLUDED_REGIONS
 from facefit.fitting.solver import solve_bounded_quadratic
 from facefit.geometry.alignment import (
-    align_automatically,
-    align_from_landmarks,
     landmark_rows,
     read_landmarks,
 )
@@ -55,7 +55,7 @@ SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".xyz")
 
 
 @dataclasses.dataclass(frozen=True)
-class TrackOptions:
+class TrackOptions(KeywordOptions):
     """Options of :func:`track`.
 
     Attributes
@@ -92,14 +92,6 @@ class TrackOptions:
     warm_start_max_median: float = 2.0
     exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
 
-    @classmethod
-    def from_kwargs(cls, **options) -> TrackOptions:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(options) - names)
-        if unknown:
-            raise InvalidInputError(f"unknown option(s) {unknown}; valid options: "
-                                    f"{sorted(names)}")
-        return cls(**options)
 
 
 @dataclasses.dataclass
@@ -398,12 +390,8 @@ def _initial_frame_pose(model: FaceModel, scan: Scan, landmarks) -> Similarity:
         if "ibug68" not in model.landmarks:
             raise InvalidInputError(f"landmarks given but model {model.name!r} has no 'ibug68'")
         landmark_rows(len(landmarks))
-        return align_from_landmarks(landmarks * scan.to_mm, model.instance(),
-                                    model.landmarks["ibug68"]).inverse()
-    weights = np.zeros(model.n_vertices)
-    weights[model.regions.get("face", np.arange(model.n_vertices))] = 1.0
-    return align_automatically(scan, model.instance(), model.faces,
-                               model_weights=weights).transform.inverse()
+        return landmark_pose(model, landmarks * scan.to_mm)
+    return automatic_pose(model, scan, ClosestPoints.from_scan(scan), str(scan.path or "frame"))
 
 
 POSE_COLUMNS = ("scale", "rotvec_x", "rotvec_y", "rotvec_z",

@@ -99,6 +99,7 @@ class Scan:
         *,
         units: str = "mm",
         path: str | PathLike | None = None,
+        normals: np.ndarray | None = None,
     ) -> Scan:
         """Validate and clean arrays into a scan.
 
@@ -112,9 +113,13 @@ class Scan:
             Unit of ``vertices``; ``"auto"`` infers it from the size.
         path : path, optional
             Only used in messages and stored on the scan.
+        normals : (V, 3) float, optional
+            Point-cloud normals (e.g. from the scanner); estimated when absent. Ignored for
+            meshes, whose normals follow the triangles.
         """
         where = path if path is not None else "<arrays>"
-        return _build_scan(vertices, faces, units=units, path=path, where=str(where))
+        return _build_scan(vertices, faces, units=units, path=path, where=str(where),
+                           normals=normals)
 
 
 def load_scan(path: str | PathLike, *, units: str = "auto") -> Scan:
@@ -247,6 +252,7 @@ def _build_scan(
     units: str,
     path: str | PathLike | None,
     where: str,
+    normals: np.ndarray | None = None,
 ) -> Scan:
     _check_units_arg(units)
     v = np.asarray(vertices, dtype=np.float64)
@@ -310,8 +316,17 @@ def _build_scan(
         normals = vertex_normals(v, f)
         boundary = boundary_vertex_mask(f, len(v))
     else:
-        normals = estimate_point_normals(v)
-        boundary = cloud_boundary_mask(v, normals)
+        # one neighbour query serves both the normals and the rim test
+        neighbours = cKDTree(v).query(v, k=min(16, len(v)), workers=-1)
+        if normals is None:
+            normals = estimate_point_normals(v, neighbours=neighbours)
+        else:
+            normals = np.asarray(normals, dtype=np.float64)
+            if normals.shape != v.shape:
+                raise InvalidInputError(f"{where}: normals must have shape {v.shape}, got "
+                                        f"{normals.shape}")
+            normals = _normalise(normals)
+        boundary = cloud_boundary_mask(v, normals, neighbours=neighbours)
     return Scan(
         vertices=v,
         faces=f,
@@ -434,7 +449,8 @@ def _normalise(n: np.ndarray) -> np.ndarray:
 
 
 def estimate_point_normals(
-    points: np.ndarray, *, k: int = 16, viewpoint: np.ndarray | None = None
+    points: np.ndarray, *, k: int = 16, viewpoint: np.ndarray | None = None,
+    neighbours: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Unit normals of a point cloud by PCA of the ``k`` nearest neighbours.
 
@@ -446,14 +462,18 @@ def estimate_point_normals(
     viewpoint : (3,) float, optional
         Normals are flipped to face it. Default: oriented away from the centroid, which is
         outwards for a head or an open face scan.
+    neighbours : ((V, k), (V, k)), optional
+        A precomputed ``cKDTree.query(points, k)`` result (distances, indices).
 
     Returns
     -------
     (V, 3) float64
     """
     p = np.asarray(points, dtype=np.float64)
-    k = int(min(max(k, 3), len(p)))
-    _, idx = cKDTree(p).query(p, k=k, workers=-1)
+    if neighbours is None:
+        k = int(min(max(k, 3), len(p)))
+        neighbours = cKDTree(p).query(p, k=k, workers=-1)
+    idx = neighbours[1]
     nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb)
     _, vecs = np.linalg.eigh(cov)
@@ -466,7 +486,8 @@ def estimate_point_normals(
     return _normalise(normals)
 
 
-def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16) -> np.ndarray:
+def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16,
+                        neighbours: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Points at the rim of a sampled surface: their neighbours lie mostly on one side.
 
     Parameters
@@ -475,14 +496,18 @@ def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16)
     normals : (V, 3) float
     k : int
         Neighbours used.
+    neighbours : ((V, k), (V, k)), optional
+        A precomputed ``cKDTree.query(points, k)`` result (distances, indices).
 
     Returns
     -------
     (V,) bool
     """
     p = np.asarray(points, dtype=np.float64)
-    k = int(min(max(k, 4), len(p)))
-    dist, idx = cKDTree(p).query(p, k=k, workers=-1)
+    if neighbours is None:
+        k = int(min(max(k, 4), len(p)))
+        neighbours = cKDTree(p).query(p, k=k, workers=-1)
+    dist, idx = neighbours
     offset = p[idx].mean(axis=1) - p
     offset -= np.einsum("ij,ij->i", offset, normals)[:, None] * normals
     radius = dist[:, -1]

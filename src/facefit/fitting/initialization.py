@@ -1,0 +1,42 @@
+"""Initial poses of scans and frames: from landmarks, or found automatically."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from facefit.geometry.alignment import align_automatically, align_from_landmarks
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.scan import Scan
+from facefit.geometry.transforms import Similarity
+from facefit.models.base import FaceModel
+
+log = logging.getLogger(__name__)
+
+
+#: Model regions the automatic alignment matches: the whole head but the cut neck and the
+#: cavities. Matching the face alone lets an open mouth or a raised brow pull the face
+#: onto the wrong part of a head scan (measured on the bench scans).
+ALIGNMENT_REGIONS = ("face", "ears", "scalp")
+
+
+def alignment_weights(model: FaceModel) -> np.ndarray:
+    weights = np.zeros(model.n_vertices)
+    for name in ALIGNMENT_REGIONS:
+        weights[model.regions.get(name, [])] = 1.0
+    return weights if weights.any() else np.ones(model.n_vertices)
+
+
+def landmark_pose(model: FaceModel, landmarks: np.ndarray) -> Similarity:
+    """Model → scan similarity from scan landmarks ``(L, 3)`` (mm)."""
+    return align_from_landmarks(landmarks, model.instance(), model.landmarks["ibug68"]).inverse()
+
+
+def automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str
+                   ) -> Similarity:
+    """Model → scan similarity without landmarks (pass 1 then refines it)."""
+    result = align_automatically(scan, model.instance(), model.faces,
+                                 model_weights=alignment_weights(model), index=index)
+    log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
+    return result.transform.inverse()

@@ -33,10 +33,18 @@ def landmark_pose(model: FaceModel, landmarks: np.ndarray) -> Similarity:
     return align_from_landmarks(landmarks, model.instance(), model.landmarks["ibug68"]).inverse()
 
 
+#: Wider than align_automatically's defaults: twice the hypotheses from the global search,
+#: twice as many refined with scale, and a looser trim (the model's head is not the
+#: person's). On the 18 bench scans with the default model this took the poses within
+#: 10 mm of the landmark poses from 14 to 17, for 1.8× the time (about 2.8 s a scan).
+AUTOMATIC_SEARCH = {"n_hypotheses": 16, "keep_best": 4, "fine_trim": 0.8}
+
+
 def automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str
                    ) -> Similarity:
     """Model → scan similarity without landmarks (pass 1 then refines it)."""
     result = align_automatically(scan, model.instance(), model.faces,
-                                 model_weights=alignment_weights(model), index=index)
+                                 model_weights=alignment_weights(model), index=index,
+                                 **AUTOMATIC_SEARCH)
     log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
     return result.transform.inverse()

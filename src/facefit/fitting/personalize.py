@@ -70,6 +70,9 @@ SCALE_FREEDOM = 1.25
 #: at the end of pass 1 for the scan to count as a face the model overlaps.
 MIN_OVERLAP = 0.25
 
+#: A scan whose pass-1 median distance exceeds this multiple of the others' is re-aligned.
+STRAGGLER_FACTOR = 1.4
+
 #: Largest ratio between a scan's size (in the model frame) and the model's, either way: a
 #: head scan with shoulders and hair stays well inside it, a wrong unit does not.
 MAX_SIZE_RATIO = 6.0
@@ -403,6 +406,44 @@ class _Fitter:
         return identity, offsets
 
 
+def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np.ndarray
+                        ) -> bool:
+    """Re-align, with the person's fitted head, scans that fit far worse than the others.
+
+    One person's scans should all fit about equally well after pass 1; a scan whose median
+    distance is more than ``STRAGGLER_FACTOR`` times the others' was most likely aligned to
+    the wrong part of the head. Its automatic alignment is repeated against the fitted
+    identity, which resembles the scan far more than the mean did, and kept when it fits
+    better. Scans with landmarks are never re-aligned. Returns whether any pose changed.
+    """
+    # over all unmasked vertices, matched or not: a misaligned scan leaves many unmatched
+    candidates = candidate_mask(model, DEFAULT_EXCLUDED_REGIONS)
+    medians = np.array([np.median(s.last.distance[candidates]) for s in states])
+    log.debug("pass-1 medians over all unmasked vertices: %s", np.round(medians, 2))
+    if len(states) < 2:
+        return False
+    typical = float(np.median(medians))
+    person = model.with_mean(model.mean, identity=identity)
+    changed = False
+    for state, median in zip(states, medians, strict=True):
+        if state.landmarks is not None or median <= STRAGGLER_FACTOR * typical:
+            continue
+        pose = automatic_pose(person, state.scan, state.index, state.name)
+        m = person.instance()
+        corr = find_correspondences(m, vertex_normals(m, model.faces), pose, state.index,
+                                    candidates=candidate_mask(model, DEFAULT_EXCLUDED_REGIONS),
+                                    max_distance=5.0)
+        new_median = float(np.median(corr.distance[corr.weights > 0]))
+        log.info("%s: fit %.2f mm vs %.2f mm typical; re-aligned to the fitted head: %.2f mm",
+                 state.name, median, typical, new_median)
+        if new_median < median:
+            state.pose = pose
+            state.expression = model.expression_vector()
+            state.scale_bounds = (pose.scale / SCALE_FREEDOM, pose.scale * SCALE_FREEDOM)
+            changed = True
+    return changed
+
+
 def _check_overlap(model: FaceModel, fitter: _Fitter) -> None:
     """Raise when, after pass 1, a scan covers too little of the model's face."""
     face = np.zeros(model.n_vertices, dtype=bool)
@@ -499,6 +540,9 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     identity, _ = fitter.run(model.identity_vector(), None, iterations=n1, with_offsets=False,
                              landmark_schedule=landmark_schedule, label="pass 1")
+    if _realign_stragglers(model, states, identity):
+        identity, _ = fitter.run(identity, None, iterations=n1, with_offsets=False,
+                                 landmark_schedule=lambda it: 0.0, label="pass 1 (realigned)")
     _check_overlap(model, fitter)
     identity_1 = identity.copy()
     generic = [(s.pose, s.expression.copy(), model.instance(identity, s.expression))

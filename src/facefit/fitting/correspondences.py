@@ -43,7 +43,8 @@ class Correspondences:
     weights : (N,)
         1 for accepted pairs, 0 for rejected ones.
     distance : (N,)
-        Paper distance ``sqrt(min(‖m−t‖², ‖m−p‖²))`` in model-frame mm.
+        Paper distance ``sqrt(min(‖m−t‖², ‖m−p‖²))`` in model-frame mm (``inf`` for
+        vertices that are not candidates, which are not queried).
     use_plane : (N,) bool
         Which branch of the paper's minimum won.
     threshold : float
@@ -92,21 +93,29 @@ def find_correspondences(points: np.ndarray, normals: np.ndarray, pose: Similari
     unsigned_normals : bool
         Compare normals up to sign (point clouds whose normal orientation is unknown).
     """
-    query = pose.apply(points)
+    n = len(points)
+    ids = np.flatnonzero(candidates)  # masked vertices are never queried
+    query = pose.apply(points[ids])
     result = index.query(query)
-    sqdist, use_plane = paper_distance(query, result)
-    scan_targets = np.where(use_plane[:, None], result.plane_point, result.vertex_point)
-    inverse = pose.inverse()
-    targets = inverse.apply(scan_targets)
-    distance = np.sqrt(sqdist) / pose.scale
+    sqdist, plane = paper_distance(query, result)
+    scan_targets = np.zeros((n, 3))
+    scan_targets[ids] = np.where(plane[:, None], result.plane_point, result.vertex_point)
+    targets = np.zeros((n, 3))
+    targets[ids] = pose.inverse().apply(scan_targets[ids])
+    distance = np.full(n, np.inf)
+    distance[ids] = np.sqrt(sqdist) / pose.scale
+    use_plane = np.zeros(n, dtype=bool)
+    use_plane[ids] = plane
 
     scan_normals = result.normal @ pose.rotation  # rotate into the model frame (Rᵀ n)
-    cosine = np.einsum("ij,ij->i", normals, scan_normals)
+    cosine = np.einsum("ij,ij->i", normals[ids], scan_normals)
     if unsigned_normals:
         cosine = np.abs(cosine)
-    ok = candidates & np.isfinite(distance) & (cosine >= np.cos(np.radians(max_angle_deg)))
+    good = np.isfinite(distance[ids]) & (cosine >= np.cos(np.radians(max_angle_deg)))
     if reject_boundary:
-        ok &= ~result.on_boundary
+        good &= ~result.on_boundary
+    ok = np.zeros(n, dtype=bool)
+    ok[ids] = good
     threshold = float(max_distance)
     if np.any(ok):
         threshold = max(threshold, median_factor * float(np.median(distance[ok])))

@@ -78,7 +78,7 @@ STRAGGLER_FACTOR = 1.4
 MAX_SIZE_RATIO = 6.0
 
 #: The dense Hessian in (θ, ψ) is the costliest piece of an outer iteration and changes
-#: little from one to the next; it is rebuilt on the first two iterations of a pass and then
+#: little from one to the next; it is rebuilt on the first iteration of a pass and then
 #: every third (the steps always use the exact current gradient, see ``solve_coefficients``).
 HESSIAN_REFRESH = 3
 
@@ -374,7 +374,7 @@ class _Fitter:
                     * charbonnier_weights(residual, epsilon)))
             current = np.stack([s.expression for s in self.states])
             bounds = self._step_bounds(it, identity, current)
-            if it < 2 or it % HESSIAN_REFRESH == 0 or self.model.kind != "linear":
+            if it % HESSIAN_REFRESH == 0 or self.model.kind != "linear":
                 hessian = coefficient_hessian(terms, bounds)
             if with_offsets:
                 identity, expressions, offsets = alternate_coefficients_and_offsets(
@@ -406,8 +406,8 @@ class _Fitter:
         return identity, offsets
 
 
-def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np.ndarray
-                        ) -> bool:
+def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np.ndarray,
+                        candidates: np.ndarray) -> bool:
     """Re-align, with the person's fitted head, scans that fit far worse than the others.
 
     One person's scans should all fit about equally well after pass 1; a scan whose median
@@ -417,8 +417,7 @@ def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np
     better. Scans with landmarks are never re-aligned. Returns whether any pose changed.
     """
     # over all unmasked vertices, matched or not: a misaligned scan leaves many unmatched
-    candidates = candidate_mask(model, DEFAULT_EXCLUDED_REGIONS)
-    medians = np.array([np.median(s.last.distance[candidates]) for s in states])
+    medians = np.array([np.median(s.last.distance[candidates]) for s in states])  # finite
     log.debug("pass-1 medians over all unmasked vertices: %s", np.round(medians, 2))
     if len(states) < 2:
         return False
@@ -431,7 +430,7 @@ def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np
         pose = automatic_pose(person, state.scan, state.index, state.name)
         m = person.instance()
         corr = find_correspondences(m, vertex_normals(m, model.faces), pose, state.index,
-                                    candidates=candidate_mask(model, DEFAULT_EXCLUDED_REGIONS),
+                                    candidates=candidates,
                                     max_distance=5.0)
         new_median = float(np.median(corr.distance[corr.weights > 0]))
         log.info("%s: fit %.2f mm vs %.2f mm typical; re-aligned to the fitted head: %.2f mm",
@@ -540,7 +539,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     identity, _ = fitter.run(model.identity_vector(), None, iterations=n1, with_offsets=False,
                              landmark_schedule=landmark_schedule, label="pass 1")
-    if _realign_stragglers(model, states, identity):
+    if _realign_stragglers(model, states, identity, fitter.candidates):
         identity, _ = fitter.run(identity, None, iterations=n1, with_offsets=False,
                                  landmark_schedule=lambda it: 0.0, label="pass 1 (realigned)")
     _check_overlap(model, fitter)

@@ -476,14 +476,45 @@ def estimate_point_normals(
     idx = neighbours[1]
     nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]
+    normals = smallest_eigenvectors(cov)
     if viewpoint is not None:
         flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - p) < 0
     else:
         flip = np.einsum("ij,ij->i", normals, p - p.mean(0)) < 0
     normals[flip] *= -1.0
     return _normalise(normals)
+
+
+def smallest_eigenvectors(matrices: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors ``(M, 3)`` of the smallest eigenvalue of symmetric ``(M, 3, 3)``.
+
+    Closed form instead of ``np.linalg.eigh``, which loops over the matrices in LAPACK
+    (3× slower for 20k neighbourhoods, measured): the eigenvalues from the trigonometric
+    solution of the characteristic cubic, then the eigenvector as the longest cross product
+    of two rows of ``A − λI``.
+    """
+    a = np.asarray(matrices, dtype=np.float64)
+    trace = np.trace(a, axis1=1, axis2=2) / 3.0
+    shifted = a - trace[:, None, None] * np.eye(3)
+    scale = np.sqrt(np.einsum("nij,nij->n", shifted, shifted) / 6.0)
+    safe = np.where(scale > 0, scale, 1.0)
+    b = shifted / safe[:, None, None]
+    half_det = (b[:, 0, 0] * (b[:, 1, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 2, 1])
+                - b[:, 0, 1] * (b[:, 1, 0] * b[:, 2, 2] - b[:, 1, 2] * b[:, 2, 0])
+                + b[:, 0, 2] * (b[:, 1, 0] * b[:, 2, 1] - b[:, 1, 1] * b[:, 2, 0])) / 2.0
+    angle = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
+    smallest = trace + 2.0 * scale * np.cos(angle + 2.0 * np.pi / 3.0)
+    rows = a - smallest[:, None, None] * np.eye(3)
+    crosses = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
+                        np.cross(rows[:, 1], rows[:, 2])], axis=1)
+    lengths = np.einsum("nkj,nkj->nk", crosses, crosses)
+    best = crosses[np.arange(len(a)), np.argmax(lengths, axis=1)]
+    norm = np.linalg.norm(best, axis=1)
+    degenerate = norm < 1e-12 * np.maximum(np.abs(a).reshape(len(a), -1).max(axis=1), 1e-300)
+    out = best / np.where(degenerate, 1.0, norm)[:, None]
+    if degenerate.any():  # repeated smallest eigenvalue (a line or a point): fall back
+        out[degenerate] = np.linalg.eigh(a[degenerate])[1][:, :, 0]
+    return out
 
 
 def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16,

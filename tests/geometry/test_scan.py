@@ -203,3 +203,23 @@ def test_smallest_eigenvectors_match_eigh_including_degenerate_cases():
     # where the smallest eigenvalue is simple, it is the same axis as eigh's (up to sign)
     cosine = np.abs(np.einsum("ij,ij->i", vectors[:500], reference[:500, :, 0]))
     np.testing.assert_allclose(cosine, 1.0, atol=1e-9)
+
+
+def test_point_cloud_normals_in_the_file_are_kept(tmp_path):
+    from facefit.geometry.scan import load_scan
+
+    rng = np.random.default_rng(4)
+    points = rng.normal(size=(300, 3)) * np.array([60.0, 80.0, 5.0])  # a noisy slab, mm
+    normals = rng.normal(size=(300, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)  # not the slab's: must survive
+    header = ("ply\nformat ascii 1.0\nelement vertex 300\n"
+              + "".join(f"property float {a}\n" for a in ("x", "y", "z", "nx", "ny", "nz"))
+              + "end_header\n")
+    rows = "\n".join(" ".join(f"{v:.7f}" for v in row) for row in np.c_[points, normals])
+    (tmp_path / "cloud.ply").write_text(header + rows + "\n")
+    np.savetxt(tmp_path / "cloud.xyz", np.c_[points, normals])
+    for name in ("cloud.ply", "cloud.xyz"):
+        scan = load_scan(tmp_path / name, units="mm")
+        assert scan.is_point_cloud
+        # float32 in the PLY: 1e-6 relative
+        np.testing.assert_allclose(scan.normals, normals, atol=1e-5)

@@ -155,15 +155,19 @@ def load_scan(path: str | PathLike, *, units: str = "auto") -> Scan:
         raise FileFormatError(p, "file is empty")
     suffix = p.suffix.lower()
     if suffix in CLOUD_SUFFIXES:
-        vertices, faces = _read_xyz(p), None
+        (vertices, normals), faces = _read_xyz(p), None
     elif suffix in MESH_SUFFIXES:
-        vertices, faces = _read_with_trimesh(p, suffix)
+        vertices, faces, normals = _read_with_trimesh(p, suffix)
     else:
         raise FileFormatError(
             p, f"unsupported extension {suffix!r}; expected one of "
             f"{sorted(MESH_SUFFIXES | CLOUD_SUFFIXES)}"
         )
-    return _build_scan(vertices, faces, units=units, path=p, where=str(p))
+    if normals is not None and (normals.shape != vertices.shape
+                                or not np.all(np.isfinite(normals))
+                                or np.any(np.linalg.norm(normals, axis=1) == 0)):
+        normals = None  # unusable normals: estimate them instead
+    return _build_scan(vertices, faces, units=units, path=p, where=str(p), normals=normals)
 
 
 def _check_units_arg(units: str) -> None:
@@ -171,7 +175,7 @@ def _check_units_arg(units: str) -> None:
         raise InvalidInputError(f"units must be 'auto', 'mm', 'cm' or 'm', got {units!r}")
 
 
-def _read_xyz(path: Path) -> np.ndarray:
+def _read_xyz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
     except ValueError as exc:
@@ -180,11 +184,14 @@ def _read_xyz(path: Path) -> np.ndarray:
         raise FileFormatError(path, "no points found")
     if data.shape[1] < 3:
         raise FileFormatError(path, f"expected at least 3 columns (x y z), found {data.shape[1]}")
-    # Extra columns (normals, colours) are ignored: normals are re-estimated consistently.
-    return data[:, :3]
+    # x y z nx ny nz: the scanner's normals are kept; other layouts (colours) are ignored
+    normals = data[:, 3:6] if data.shape[1] == 6 else None
+    return data[:, :3], normals
 
 
-def _read_with_trimesh(path: Path, suffix: str) -> tuple[np.ndarray, np.ndarray | None]:
+def _read_with_trimesh(path: Path, suffix: str
+                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``(vertices, faces or None, point normals or None)``; normals only for PLY clouds."""
     import trimesh
 
     try:
@@ -209,7 +216,13 @@ def _read_with_trimesh(path: Path, suffix: str) -> tuple[np.ndarray, np.ndarray 
     if suffix == ".stl" and faces is not None and len(faces):
         # STL stores each triangle with its own three corners; weld them into a mesh.
         vertices, faces = _merge_duplicate_vertices(vertices, faces)
-    return vertices, faces
+    normals = None
+    if faces is None:
+        raw = getattr(loaded, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
+        if isinstance(raw, dict) and all(k in raw for k in ("nx", "ny", "nz")):
+            normals = np.column_stack([np.asarray(raw[k], np.float64).ravel()
+                                       for k in ("nx", "ny", "nz")])
+    return vertices, faces, normals
 
 
 def _merge_duplicate_vertices(

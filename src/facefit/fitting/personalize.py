@@ -67,8 +67,11 @@ ProgressCallback = Callable[[str, int, int], None]
 SCALE_FREEDOM = 1.25
 
 #: Fewest model face vertices (as a fraction of the unmasked ones) that must find the scan
-#: at the end of pass 1 for the scan to count as a face the model overlaps.
-MIN_OVERLAP = 0.25
+#: at the end of pass 1, and the largest median distance (mm) of those that do, for the
+#: scan to count as a face the model fits. Measured with the default model: bench and
+#: example faces end pass 1 at 80–86 % and 0.34–0.65 mm, a 300 mm slab at 26 % and 2.4 mm.
+MIN_OVERLAP = 0.5
+MAX_PASS1_MEDIAN_MM = 2.0
 
 #: A scan whose pass-1 median distance exceeds this multiple of the others' is re-aligned.
 STRAGGLER_FACTOR = 1.4
@@ -457,12 +460,16 @@ def _check_overlap(model: FaceModel, fitter: _Fitter) -> None:
                 f"{size / model_size:.3g} times the model's size; it is not a head scan in "
                 f"the given units ({state.scan.units}) — check the file and --units")
         covered = float(np.mean(state.last.weights[face] > 0))
-        if covered < MIN_OVERLAP:
+        median = float(np.median(state.last.distance[state.last.weights > 0]))
+        log.debug("%s: pass 1 covers %.0f%% of the face at a median of %.2f mm", state.name,
+                  100 * covered, median)
+        if covered < MIN_OVERLAP or median > MAX_PASS1_MEDIAN_MM:
             where = state.scan.path or state.name
             raise FittingError(
-                f"{where}: after fitting, only {covered:.0%} of the model's face lies on the "
-                f"scan (need {MIN_OVERLAP:.0%}); it does not look like a face scan in the "
-                f"given units ({state.scan.units}) — check the file, --units and landmarks")
+                f"{where}: after fitting, {covered:.0%} of the model's face lies on the scan "
+                f"at a median distance of {median:.2f} mm (need ≥ {MIN_OVERLAP:.0%} and ≤ "
+                f"{MAX_PASS1_MEDIAN_MM} mm); it does not look like a face scan in the given "
+                f"units ({state.scan.units}) — check the file, --units and landmarks")
 
 
 @single_threaded_blas

@@ -8,7 +8,6 @@ from typer.testing import CliRunner
 
 from facefit.cli import app
 from facefit.models import LinearFaceModel, MultilinearFaceModel
-from facefit.models.registry import builtin_model_path
 
 runner = CliRunner()
 
@@ -57,22 +56,20 @@ def test_info_on_real_sfm_with_expressions(shared_data):
     assert "3,448" in result.stdout and "anger" in result.stdout
 
 
-default_present = builtin_model_path("default").is_file()
-
-
-@pytest.mark.skipif(not default_present, reason="the embedded default model (issue 3) is not "
-                                                "built yet")
 def test_models_and_info_default():
     result = runner.invoke(app, ["models"])
     assert result.exit_code == 0, result.output
     assert "default" in result.stdout
     result = runner.invoke(app, ["info", "default"])
     assert result.exit_code == 0, result.output
-    assert "vertices" in result.stdout
+    assert "4,284" in result.stdout and "jawOpen" in result.stdout
+    assert "landmarks[ibug68]" in result.stdout  # rich markup escaped, not swallowed
 
 
-@pytest.mark.skipif(default_present, reason="default model present: covered above")
-def test_missing_default_model_is_a_clean_error():
+def test_missing_default_model_is_a_clean_error(monkeypatch, tmp_path):
+    from facefit.models import registry
+
+    monkeypatch.setattr(registry, "builtin_model_path", lambda name: tmp_path / "absent.npz")
     result = runner.invoke(app, ["info", "default"])
     assert result.exit_code == 1
     assert "built-in model 'default' is not installed" in result.stderr

@@ -11,15 +11,18 @@ is then quadratic and is minimised exactly:
 
 - pass 1 (:func:`solve_coefficients`): over ``a = (θ, ψ_1..ψ_K)`` with ``u`` fixed, a dense
   ``P × P`` system, ``P = n_id + K n_ex``;
-- pass 2 (:func:`solve_coefficients_and_offsets`): jointly over ``a`` and the shared offsets
-  ``u = U*`` ``(N, 3)``, by the Schur complement. Because every data target is a point
-  (the paper's closest vertex or plane projection, held fixed for the iteration), the
-  ``u``-block ``A = Σ_k (W_k + Lᵀ Ω_k L) + μ I`` is the same ``N × N`` matrix for the three
-  coordinates: it is factored once (sparse Cholesky) and solved for the ``3P`` columns of
-  ``A⁻¹ H_ua`` at once.
+- pass 2: jointly over ``a`` and the shared offsets ``u = U*`` ``(N, 3)``. Because every
+  data target is a point (the paper's closest vertex or plane projection, held fixed for
+  the iteration), the ``u``-block ``A = Σ_k (W_k + Lᵀ Ω_k L) + μ I`` is the same ``N × N``
+  matrix for the three coordinates and is factored once (sparse Cholesky, CHOLMOD).
+  :func:`solve_coefficients_and_offsets` is the exact Schur-complement solve (``3P``
+  right-hand sides of ``A⁻¹ H_ua``); :func:`alternate_coefficients_and_offsets`, used by
+  the fit, reaches the same minimiser by exact block steps with 3 right-hand sides.
 
 Box bounds on coefficients (blendshape weights in ``[0, 1]``) are handled exactly on the
-small dense (reduced) system with a bounded-variable least-squares active-set solver.
+small dense (reduced) system by a primal–dual active-set method
+(:func:`solve_bounded_quadratic`). A bilinear (multilinear) model is stepped one block at
+a time through :attr:`CoefficientBounds.pinned`, which makes each step exact.
 Weights passed in already include λ and γ/2.
 """
 

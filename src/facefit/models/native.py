@@ -110,17 +110,12 @@ def load_native(path: str | PathLike) -> FaceModel:
     FileFormatError
         When the file is not a facefit model, is truncated, or holds inconsistent arrays.
     """
+    from facefit.models.formats._files import blamed_on, read_npz
     from facefit.models.linear import LinearFaceModel
     from facefit.models.multilinear import MultilinearFaceModel
 
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {key: z[key] for key in z.files}
-    except FileNotFoundError:
-        raise FileFormatError(path, "no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise FileFormatError(path, f"not a readable .npz archive ({exc})") from None
+    arrays = read_npz(path)
     found = str(arrays.get("format", "nothing"))
     if found != FORMAT_NAME:
         raise FileFormatError(path, f"expected a {FORMAT_NAME!r} archive, found format {found!r}")
@@ -149,12 +144,10 @@ def load_native(path: str | PathLike) -> FaceModel:
         identity=need("identity"),
         metadata=json.loads(str(need("metadata_json"))),
     )
-    try:
+    with blamed_on(path):
         if kind == "linear":
             return LinearFaceModel(need("mean"), need("faces"), need("identity_basis"),
                                    need("expression_basis"), **common)
         if kind == "multilinear":
             return MultilinearFaceModel(need("mean"), need("faces"), need("core"), **common)
-    except ValueError as exc:  # InvalidInputError: inconsistent shapes inside the file
-        raise FileFormatError(path, str(exc)) from None
     raise FileFormatError(path, f"expected kind 'linear' or 'multilinear', found {kind!r}")

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facefit.errors import FileFormatError, InvalidInputError
+from facefit.errors import FileFormatError
 from facefit.models.base import CoefficientPrior
+from facefit.models.formats._files import blamed_on
 from facefit.models.linear import LinearFaceModel
 
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
@@ -105,7 +106,7 @@ def load_bfm(path: str | PathLike) -> LinearFaceModel:
                                         "fractional values")
         faces = faces_int
     n_id, n_ex = identity.shape[1], expression.shape[1]
-    try:
+    with blamed_on(path):
         return LinearFaceModel(
             mean.reshape(n, 3), faces.astype(np.int64), identity.reshape(n, 3, n_id),
             expression.reshape(n, 3, n_ex),
@@ -120,5 +121,3 @@ def load_bfm(path: str | PathLike) -> LinearFaceModel:
                 "source_units": "mm",
             },
         )
-    except InvalidInputError as exc:
-        raise FileFormatError(path, str(exc)) from None

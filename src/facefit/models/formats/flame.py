@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import io
 import pickle
-import zipfile
 from os import PathLike
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 from facefit.errors import FileFormatError, InvalidInputError
 from facefit.models.base import CoefficientPrior
 from facefit.models.formats._binary import read_bytes
+from facefit.models.formats._files import blamed_on, read_npz
 from facefit.models.linear import LinearFaceModel
 
 M_TO_MM = 1000.0
@@ -151,14 +151,7 @@ def load_flame(path: str | PathLike, *, n_shape: int = 300) -> LinearFaceModel:
     """
     path = Path(path)
     if path.suffix.lower() == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                table = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise FileFormatError(path, "no such file") from None
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-            raise FileFormatError(path, f"not a readable .npz archive of plain arrays "
-                                        f"({exc})") from None
+        table = read_npz(path)
     else:
         table = restricted_load(path)
     arrays = _flame_arrays(path, table)
@@ -180,7 +173,7 @@ def load_flame(path: str | PathLike, *, n_shape: int = 300) -> LinearFaceModel:
                                     f"{faces.dtype}")
     dirs = shapedirs.astype(np.float64) * M_TO_MM
     n_ex = n_total - n_shape
-    try:
+    with blamed_on(path):
         return LinearFaceModel(
             template.astype(np.float64) * M_TO_MM, faces.astype(np.int64),
             dirs[:, :, :n_shape], dirs[:, :, n_shape:],
@@ -195,5 +188,3 @@ def load_flame(path: str | PathLike, *, n_shape: int = 300) -> LinearFaceModel:
                 "source_units": "m",
             },
         )
-    except InvalidInputError as exc:
-        raise FileFormatError(path, str(exc)) from None

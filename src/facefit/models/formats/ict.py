@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import zipfile
 from collections.abc import Sequence
 from os import PathLike
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 
 from facefit.errors import FileFormatError, InvalidInputError
 from facefit.models.base import CoefficientPrior
+from facefit.models.formats._files import blamed_on, read_npz
 from facefit.models.formats.obj import parse_obj_vertices, read_obj
 from facefit.models.linear import LinearFaceModel
 
@@ -255,17 +255,11 @@ def load_ict_npz(path: str | PathLike) -> LinearFaceModel:
         When the file is not such an archive or its arrays disagree in shape.
     """
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in ICT_NPZ_KEYS if k not in z.files]
-            if missing:
-                raise FileFormatError(path, f"expected the ict_light.npz arrays {missing}, "
-                                            f"found only {sorted(z.files)[:8]}")
-            arrays = {k: z[k] for k in (*ICT_NPZ_KEYS, "landmarks_multipie68") if k in z.files}
-    except FileNotFoundError:
-        raise FileFormatError(path, "no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise FileFormatError(path, f"not a readable .npz archive ({exc})") from None
+    arrays = read_npz(path)
+    missing = [k for k in ICT_NPZ_KEYS if k not in arrays]
+    if missing:
+        raise FileFormatError(path, f"expected the ict_light.npz arrays {missing}, found only "
+                                    f"{sorted(arrays)[:8]}")
     vertices = arrays["vertices"]
     n = len(vertices)
     for key in ("identity_basis", "expression_basis"):
@@ -274,7 +268,7 @@ def load_ict_npz(path: str | PathLike) -> LinearFaceModel:
             raise FileFormatError(path, f"expected {key} of shape (k, {n}, 3), found "
                                         f"{basis.shape}")
     landmarks = _landmarks(path, arrays.get("landmarks_multipie68"), n)
-    try:
+    with blamed_on(path):
         return LinearFaceModel(
             vertices.astype(np.float64) * CM_TO_MM, arrays["faces"],
             np.moveaxis(arrays["identity_basis"].astype(np.float64) * CM_TO_MM, 0, 2),
@@ -287,5 +281,3 @@ def load_ict_npz(path: str | PathLike) -> LinearFaceModel:
             regions=ict_regions(vertices, landmarks.get("ibug68")),
             metadata=dict(METADATA, source_path=str(path)),
         )
-    except InvalidInputError as exc:
-        raise FileFormatError(path, str(exc)) from None

@@ -33,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from facefit.errors import FileFormatError, InvalidInputError
+from facefit.errors import FileFormatError
 from facefit.models.base import CoefficientPrior
 from facefit.models.formats._binary import BinaryReader, read_bytes
+from facefit.models.formats._files import blamed_on
 from facefit.models.linear import LinearFaceModel
 
 log = logging.getLogger(__name__)
@@ -238,7 +239,7 @@ def load_sfm(path: str | PathLike, *, expressions: str | PathLike | None = None,
     model_landmarks = {}
     if landmarks is not None:
         model_landmarks["ibug68"] = read_landmark_mapping(landmarks, n)
-    try:
+    with blamed_on(path):
         return LinearFaceModel(
             mean.reshape(n, 3), shape["triangles"], identity_basis, expression_basis,
             identity_names=[f"shape{i:03d}" for i in range(identity_basis.shape[2])],
@@ -256,5 +257,3 @@ def load_sfm(path: str | PathLike, *, expressions: str | PathLike | None = None,
                 "source_units": "mm",
             },
         )
-    except InvalidInputError as exc:
-        raise FileFormatError(path, str(exc)) from None

@@ -109,8 +109,9 @@ class FrameFit:
     vertices : (N, 3)
         The fitted mesh in the model frame (mm).
     metrics : dict
-        ``fit_to_scan`` distance statistics (mm), iterations, whether the frame was
-        re-initialised, seconds.
+        ``fit_to_scan``: distance statistics (mm) over the face vertices that carry the
+        data term; ``reinitialised``: whether the frame was aligned afresh instead of
+        warm-started; ``seconds``: time for the frame, loading included.
     """
 
     name: str
@@ -373,7 +374,9 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
                 f"mm and ≥ {MIN_ACCEPTED:.0%}); is it a face, in the given units?")
         pose, psi = pose_w, psi_w
         vertices = tracker.instance(psi)
-        errors = fit_to_scan_distances(index, pose.apply(vertices), tracker.candidates)
+        # on the data subset: the summary of what was fitted, at a quarter of the queries
+        errors = fit_to_scan_distances(index, pose.apply(vertices[tracker.subset]),
+                                       tracker.sub_candidates)
         fits.append(FrameFit(name, scan, pose, psi.copy(), vertices, {
             "fit_to_scan": distance_summary(errors), "reinitialised": reinitialised,
             "seconds": time.perf_counter() - t0}))

@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facefit.fitting.correspondences import find_correspondences
+from facefit.fitting.correspondences import (
+    CoverageSamples,
+    find_correspondences,
+    find_coverage_targets,
+)
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.transforms import Similarity
 
@@ -111,3 +115,72 @@ def test_far_outliers_are_rejected_and_the_threshold_follows_the_median():
     median = np.median(poor.distance)  # every pair is a candidate with agreeing normals
     assert poor.threshold == pytest.approx(3.0 * median)
     np.testing.assert_array_equal(poor.weights, np.r_[np.ones(40), np.zeros(5)])
+
+
+def coverage_grid(n: int = 11, size: float = 20.0):
+    """A model-frame z = 0 grid (mm) of ``n × n`` vertices."""
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    v = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    ids = np.arange(n * n).reshape(n, n)
+    a, b = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel()
+    c, d = ids[1:, 1:].ravel(), ids[1:, :-1].ravel()
+    return v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def coverage_samples(points_model, normals_model=None, area=1.0):
+    points = POSE.apply(np.asarray(points_model, float))
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1)) if normals_model is None \
+        else np.asarray(normals_model, float)
+    return CoverageSamples(points, normals @ POSE.rotation.T, area)
+
+
+def test_coverage_pull_has_the_exact_gradient_and_majorises_the_pair_energy():
+    v, f = coverage_grid()
+    rng = np.random.default_rng(3)
+    samples = rng.uniform([3, 3, 0.2], [17, 17, 0.8], size=(40, 3))
+    cover = find_coverage_targets(ClosestPoints(v, f), POSE, coverage_samples(samples),
+                                  weight=0.7, max_distance=5.0)
+    assert cover.n_accepted == 40
+    # The pair energy E(m) = Σ w ‖Σ_j b_j m_j − q‖² at m = v: its gradient is the closed form
+    # below; the folded per-vertex quadratic Σ_j W_j ‖m_j − c_j‖² must have the same one.
+    index = ClosestPoints(v, f)
+    result = index.query(samples)
+    tri = f[result.face_index]
+    residual = result.surface_point - samples
+    expected = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(expected, tri[:, k], 2 * 0.7 * result.barycentric[:, [k]] * residual)
+    folded = 2 * cover.weights[:, None] * (v - cover.targets)
+    np.testing.assert_allclose(folded, expected, atol=1e-9)  # exact up to rounding
+    # Majoriser: for any displacement the folded energy exceeds the pair energy by the
+    # same constant as at m = v (Jensen with Σ b = 1), i.e. it never undershoots.
+    def pair_energy(m):
+        p = np.einsum("sk,skc->sc", result.barycentric, m[tri])
+        return 0.7 * np.sum((p - samples) ** 2)
+
+    def folded_energy(m):
+        return np.sum(cover.weights * np.sum((m - cover.targets) ** 2, axis=1))
+
+    gap = folded_energy(v) - pair_energy(v)
+    for _ in range(5):
+        m = v + rng.normal(scale=0.5, size=v.shape)
+        assert folded_energy(m) - pair_energy(m) >= gap - 1e-9
+
+
+def test_coverage_drops_border_far_and_flipped_samples():
+    v, f = coverage_grid()
+    samples = np.array([[10.0, 10.0, 0.5],    # inside: kept
+                        [25.0, 10.0, 0.5],    # beyond the grid's edge: closest point on border
+                        [10.0, 10.0, 9.0],    # too far
+                        [12.0, 12.0, 0.5]])   # normal pointing away
+    normals = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, -1.0]])
+    cover = find_coverage_targets(ClosestPoints(v, f), POSE,
+                                  coverage_samples(samples, normals), weight=1.0,
+                                  max_distance=5.0)
+    assert cover.n_accepted == 1
+    # The kept sample's pull sums to its weight over its triangle's corners, and moves them
+    # by the sample's offset from the surface (0.5 mm up).
+    assert cover.weights.sum() == pytest.approx(1.0)
+    pulled = cover.weights > 0
+    np.testing.assert_allclose(cover.targets[pulled] - v[pulled], [[0, 0, 0.5]] * pulled.sum(),
+                               atol=1e-9)

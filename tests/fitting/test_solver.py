@@ -45,7 +45,7 @@ def make_problem(model, seed: int = 0, bounded: bool = True, noise: float = 0.1,
     """
     rng = np.random.default_rng(seed)
     op = detail_operator(model.mean, model.faces)
-    jac = Jacobians(model.identity_basis, model.expression_basis, op)
+    jac = Jacobians(model.identity_basis, model.expression_basis)
     theta = rng.normal(size=model.n_identity)
     detail = person_detail(model, 3.0)
     terms = []
@@ -97,7 +97,7 @@ def test_energy_gradient_and_hessian_match_finite_differences(model):
     np.testing.assert_allclose(2 * half_gradient, numeric_gradient(energy, x, 1e-3),
                                rtol=1e-6, atol=1e-6 * np.abs(half_gradient).max())
     # The normal equations: ½∇E(a) = H a − g, with H from float32 Gram products (≈1e-6).
-    hessian = coefficient_hessian(terms, bounds)
+    hessian = coefficient_hessian(terms, op, bounds)
     rhs = coefficient_gradient(terms, op, model.mean, offsets)
     np.testing.assert_allclose(hessian @ x - rhs, half_gradient,
                                atol=1e-5 * np.abs(rhs).max())
@@ -181,7 +181,7 @@ def offsets_gradient(terms, op, mean, identity, expressions, offsets, mu):
     """Half the gradient (N, 3) of quadratic_energy with respect to U*."""
     grad = mu * offsets
     for t, psi in zip(terms, expressions, strict=True):
-        m = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi + offsets
+        m = t.offset + t.jacobians.apply(identity, psi) + offsets
         grad = grad + t.weights[:, None] * (m - t.targets)
         grad = grad + op.T @ (t.regularizer_weights[:, None] * (op @ (m - mean)))
     return grad
@@ -222,7 +222,7 @@ def test_schur_solution_minimises_the_pass2_energy(model, bounded):
 def alternation_run(model, sweeps: int):
     """Energies and solutions of the pass-2 alternation, one sweep per call as personalize."""
     terms, op, bounds = make_problem(model)
-    hessian = coefficient_hessian(terms, bounds)
+    hessian = coefficient_hessian(terms, op, bounds)
     offsets = np.zeros_like(model.mean)
     identity, expressions = solve_coefficients(terms, op, model.mean, bounds, offsets=offsets)
     energies = [quadratic_energy(terms, op, model.mean, bounds, identity, expressions, offsets,
@@ -278,7 +278,7 @@ def test_stale_hessian_iterations_converge_to_the_exact_solution(model):
                              t.weights * rng.uniform(0.7, 1.3, t.weights.shape),
                              t.regularizer_weights * rng.uniform(0.7, 1.3, t.weights.shape))
                    for t in terms]
-    stale = coefficient_hessian(stale_terms, bounds)
+    stale = coefficient_hessian(stale_terms, op, bounds)
     identity = np.zeros(model.n_identity)
     expressions = np.zeros((3, model.n_expression))
     _, lower, upper = bounds.stacked(3)
@@ -328,7 +328,7 @@ def multilinear_terms(model, op, targets, identity, expressions):
     terms = []
     for psi, target in zip(expressions, targets, strict=True):
         jac = Jacobians(model.identity_jacobian(identity, psi),
-                        model.expression_jacobian(identity, psi), op)
+                        model.expression_jacobian(identity, psi))
         m0 = model.instance(identity, psi)
         terms.append(ScanTerms(m0 - jac.identity @ identity - jac.expression @ psi, jac, target,
                                np.ones(model.n_vertices), np.full(model.n_vertices, 1e-3)))
@@ -383,7 +383,7 @@ def block_terms(model, op, targets, identity, expressions, free: str):
             offset, j_ex = m0 - j_id @ identity, np.zeros_like(j_ex)
         else:
             offset, j_id = m0 - j_ex @ psi, np.zeros_like(j_id)
-        terms.append(ScanTerms(offset, Jacobians(j_id, j_ex, op), target,
+        terms.append(ScanTerms(offset, Jacobians(j_id, j_ex), target,
                                np.ones(model.n_vertices), np.full(model.n_vertices, 1e-3)))
     return terms
 
@@ -437,3 +437,29 @@ def test_multilinear_block_steps_never_increase_the_energy(multilinear):
     # 1e-9 relative: the float32 Gram products of the Hessian, nothing else
     assert np.all(np.diff(energies) <= 1e-9 * energies[0])
     assert energies[-1] < 0.5 * energies[0]
+
+
+def test_lifted_jacobians_give_the_subdivided_models_normal_equations(model):
+    """Products formed on the coarse mesh and lifted equal those of the explicit fine model."""
+    from facefit.geometry.subdivision import repeated_midpoint_subdivision
+
+    fine = model.subdivided(1)
+    lift, faces = repeated_midpoint_subdivision(model.faces, model.n_vertices, 1)
+    np.testing.assert_array_equal(faces, fine.faces)
+    explicit_terms, op, bounds = make_problem(fine)
+    lifted = Jacobians(model.identity_basis, model.expression_basis, lift)
+    lifted_terms = [dataclasses.replace(t, jacobians=lifted) for t in explicit_terms]
+    identity = np.linspace(-0.5, 0.5, model.n_identity)
+    expressions = np.full((len(explicit_terms), model.n_expression), 0.3)
+    offsets = np.random.default_rng(2).normal(scale=0.2, size=fine.mean.shape)
+    results = [(coefficient_hessian(t, op, bounds),
+                coefficient_energy_gradient(t, op, fine.mean, bounds, identity, expressions,
+                                            offsets),
+                t[0].jacobians.basis_gram)
+               for t in (explicit_terms, lifted_terms)]
+    for explicit, lifted_result in zip(*results, strict=True):
+        # float32 Gram products (see Jacobians.single): ~1e-6 relative to the largest entry
+        scale = np.abs(explicit).max()
+        np.testing.assert_allclose(lifted_result, explicit, atol=1e-5 * scale)
+    np.testing.assert_allclose(lifted.apply(identity, expressions[0]),
+                               fine.instance(identity, expressions[0]) - fine.mean, atol=1e-9)

@@ -122,3 +122,166 @@ def find_correspondences(points: np.ndarray, normals: np.ndarray, pose: Similari
     ok &= distance <= threshold
     return Correspondences(targets, scan_targets, ok.astype(np.float64), distance, use_plane,
                            threshold)
+
+
+#: Model regions scan points may pull on (the scan-to-model term): the face, and the mouth
+#: interior, whose rim is the lips' contact line. A model with parted lips has a gap there
+#: that no model vertex sees, so without this pull a closed-mouth scan leaves it open.
+COVERAGE_REGIONS = ("face", "mouth_interior")
+
+#: Regions masked for the model-to-scan term (nothing in a scan should match them) that
+#: scan points may still pull on: a scan with closed lips covers the model's lip gap.
+PULLED_WHEN_MASKED = ("mouth_interior",)
+
+
+def coverage_faces(model: FaceModel, candidates: np.ndarray) -> np.ndarray:
+    """Triangles ``(F', 3)`` scan points may pull on.
+
+    Those with all three vertices in :data:`COVERAGE_REGIONS` (all triangles when the model
+    names none) and either allowed data (``candidates``, ``(N,)`` bool) or in
+    :data:`PULLED_WHEN_MASKED`; other masked regions stay free of scan data.
+    """
+    named = [r for r in COVERAGE_REGIONS if r in model.regions]
+    inside = np.zeros(model.n_vertices, dtype=bool) if named else np.ones(model.n_vertices,
+                                                                           dtype=bool)
+    for name in named:
+        inside[model.regions[name]] = True
+    allowed = candidates.copy()
+    for name in PULLED_WHEN_MASKED:
+        allowed[model.regions.get(name, [])] = True
+    keep = inside & allowed
+    return model.faces[keep[model.faces].all(axis=1)]
+
+
+@dataclasses.dataclass
+class CoverageSamples:
+    """A fixed subset of scan points for the scan-to-model term.
+
+    Attributes
+    ----------
+    points, normals : (S, 3)
+        Scan-frame positions (mm) and unit normals.
+    area : float
+        Scan area (mm²) each sample stands for. Divided by the model's area per vertex it
+        gives the sample's weight relative to one model vertex of the data term, so the term
+        does not depend on the scan's or the model's resolution.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    area: float
+
+    @classmethod
+    def from_scan(cls, scan, pose: Similarity, box: tuple[np.ndarray, np.ndarray], *,
+                  max_samples: int = 8000, seed: int = 0) -> CoverageSamples:
+        """Up to ``max_samples`` interior scan vertices inside a model-frame box.
+
+        Parameters
+        ----------
+        scan : Scan
+        pose : Similarity
+            Current model frame → scan frame.
+        box : ((3,), (3,))
+            Model-frame corners (mm) of the region worth sampling (the covered model
+            region, with a margin): the samples go where the model can use them.
+        max_samples : int
+            Drawn at random (reproducibly) when more scan vertices qualify.
+        """
+        inside = np.all((pose.inverse().apply(scan.vertices) >= box[0])
+                        & (pose.inverse().apply(scan.vertices) <= box[1]), axis=1)
+        if len(scan.boundary_vertices) == scan.n_vertices:
+            inside &= ~scan.boundary_vertices
+        candidates = np.flatnonzero(inside)
+        rng = np.random.default_rng(seed)
+        ids = rng.choice(candidates, size=min(max_samples, len(candidates)), replace=False)
+        # the sampled vertices stand for the whole qualifying area
+        area = _scan_area(scan) * len(candidates) / scan.n_vertices
+        return cls(scan.vertices[ids], scan.normals[ids], area / max(len(ids), 1))
+
+
+def _scan_area(scan) -> float:
+    """Surface area (mm²) of a mesh; for a cloud, points times squared mean spacing."""
+    if not scan.is_point_cloud:
+        v, f = scan.vertices, scan.faces
+        return float(0.5 * np.linalg.norm(
+            np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    from scipy.spatial import cKDTree
+
+    spacing, _ = cKDTree(scan.vertices).query(scan.vertices, k=2)
+    return float(scan.n_vertices * np.mean(spacing[:, 1]) ** 2)
+
+
+def mean_vertex_area(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Surface area per vertex (mm²) of the vertices the triangles ``faces`` use."""
+    v = vertices
+    area = 0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]],
+                                         v[faces[:, 2]] - v[faces[:, 0]]), axis=1).sum()
+    return float(area / max(len(np.unique(faces)), 1))
+
+
+@dataclasses.dataclass
+class CoverageTargets:
+    """The scan-to-model pairs of one instance, folded onto the model vertices.
+
+    A pair (scan sample ``q``, closest model point ``p = Σ_j b_j m_j``) contributes
+    ``w b_j ‖m_j − (m_j + q − p)‖²`` to vertex ``j``: the same gradient as ``w‖p − q‖²``
+    and, by convexity (``Σ b_j = 1``), an upper bound of it, so the per-vertex quadratic is
+    a majoriser and the data term keeps its block-diagonal form.
+
+    Attributes
+    ----------
+    weights : (N,)
+        Summed ``w b_j`` per model vertex (0 where no sample pulls).
+    targets : (N, 3)
+        Weighted mean target per vertex, model frame (mm); 0 where ``weights`` is 0.
+    n_accepted : int
+        Accepted sample pairs.
+    """
+
+    weights: np.ndarray
+    targets: np.ndarray
+    n_accepted: int
+
+
+def find_coverage_targets(index: ClosestPoints, pose: Similarity, samples: CoverageSamples, *,
+                          weight: float, max_distance: float, max_angle_deg: float = 60.0,
+                          unsigned_normals: bool = False) -> CoverageTargets:
+    """Scan-to-model targets: every scan sample pulls its closest point on the model.
+
+    Parameters
+    ----------
+    index : ClosestPoints
+        Over the model instance (model frame, mm) and the triangles samples may pull on
+        (:func:`coverage_faces`; re-index a deforming instance with
+        :meth:`ClosestPoints.moved`). A sample whose closest point is on their border (the
+        face outline, the eye rims) is dropped, as it lies beyond what they model.
+    pose : Similarity
+        Model frame → scan frame.
+    samples : CoverageSamples
+    weight : float
+        Weight of one sample pair relative to one model vertex of the data term.
+    max_distance : float
+        Pairs farther apart (model-frame mm) are outliers.
+    max_angle_deg : float
+        Largest accepted angle between the sample's and the triangle's normals.
+    unsigned_normals : bool
+        Compare normals up to sign (point clouds of unknown orientation).
+    """
+    points, faces = index.vertices, index.faces
+    queries = pose.inverse().apply(samples.points)
+    face, bary, closest, on_border, distance = index.locate(queries)
+    cosine = np.einsum("ij,ij->i", index.face_normals[face], samples.normals @ pose.rotation)
+    if unsigned_normals:
+        cosine = np.abs(cosine)
+    ok = ~on_border & (distance <= max_distance) & (cosine >= np.cos(np.radians(max_angle_deg)))
+    n = len(points)
+    tri = faces[face[ok]]                                   # (S', 3) pulled vertices
+    w = (weight * bary[ok]).ravel()                         # (3 S',)
+    pulled = (points[tri] + (queries[ok] - closest[ok])[:, None, :]).reshape(-1, 3)
+    # float64 even when no pair is accepted (bincount of nothing is integer)
+    weights = np.bincount(tri.ravel(), w, minlength=n).astype(np.float64)
+    targets = np.stack([np.bincount(tri.ravel(), w * pulled[:, c], minlength=n)
+                        for c in range(3)], axis=1).astype(np.float64)
+    has = weights > 0
+    targets[has] /= weights[has, None]
+    return CoverageTargets(weights, targets, int(np.count_nonzero(ok)))

@@ -20,7 +20,7 @@ def distance_summary(distances: np.ndarray) -> dict[str, float]:
 
 def points_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Distance ``(M,)`` from each point ``(M, 3)`` to the triangle mesh ``(vertices, faces)``."""
-    return ClosestPoints(vertices, faces).query(points).distance
+    return ClosestPoints(vertices, faces).locate(points)[4]
 
 
 def fit_to_scan_distances(scan_index: ClosestPoints, fit_vertices: np.ndarray,
@@ -75,12 +75,22 @@ def surface_distance_stats(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.n
                                                                   fit_mask))}
 
 
+#: Scan vertices measured by :func:`scan_to_fit_distances` at most: a fixed random sample
+#: of this size pins RMS, median and p95 to well under 1 % of their value.
+MAX_SCAN_SAMPLES = 25_000
+
+
 def scan_to_fit_distances(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.ndarray
                           ) -> np.ndarray:
     """Distances ``(M,)`` (mm) from scan vertices to the fit, where the fit covers them.
 
     Scan vertices whose closest fit point lies on the fit's border (hair, shoulders, parts
-    the model does not cover) are left out.
+    the model does not cover) are left out. Scans with more than
+    :data:`MAX_SCAN_SAMPLES` vertices are measured on a fixed random sample of them.
     """
-    to_fit = ClosestPoints(fit_vertices, fit_faces).query(scan.vertices)
-    return to_fit.distance[~to_fit.on_boundary]
+    points = scan.vertices
+    if len(points) > MAX_SCAN_SAMPLES:
+        rng = np.random.default_rng(0)
+        points = points[np.sort(rng.choice(len(points), MAX_SCAN_SAMPLES, replace=False))]
+    _, _, _, on_border, distance = ClosestPoints(fit_vertices, fit_faces).locate(points)
+    return distance[~on_border]

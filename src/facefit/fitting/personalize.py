@@ -27,8 +27,12 @@ from facefit._threads import single_threaded_blas
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import (
     Correspondences,
+    CoverageSamples,
     candidate_mask,
+    coverage_faces,
     find_correspondences,
+    find_coverage_targets,
+    mean_vertex_area,
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
 from facefit.fitting.initialization import automatic_pose, landmark_pose
@@ -51,6 +55,7 @@ from facefit.geometry.alignment import (
 )
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import Scan, load_scan, vertex_normals
+from facefit.geometry.subdivision import repeated_midpoint_subdivision
 from facefit.geometry.transforms import Similarity, umeyama
 from facefit.models.base import FaceModel
 
@@ -79,6 +84,10 @@ STRAGGLER_FACTOR = 1.4
 #: Largest ratio between a scan's size (in the model frame) and the model's, either way: a
 #: head scan with shoulders and hair stays well inside it, a wrong unit does not.
 MAX_SIZE_RATIO = 6.0
+
+#: Margin (mm) around the model's covered region within which scan points are sampled for
+#: the scan-to-model term: room for the fit to grow where the model falls short.
+COVERAGE_MARGIN_MM = 15.0
 
 #: The dense Hessian in (θ, ψ) is the costliest piece of an outer iteration and changes
 #: little from one to the next; it is rebuilt on the first iteration of a pass and then
@@ -109,6 +118,11 @@ class PersonalizeOptions(KeywordOptions):
         gives a σ for expressions).
     offset_weight : float
         μ, the weight of ``‖U*‖²``: keeps ``U*`` at zero where no scan asks for it.
+    coverage_weight : float
+        Weight of the scan-to-model term, per unit of scan area relative to the model-to-scan
+        term: scan points pull their closest point on the model's face and mouth interior,
+        which closes the model's parted lips on closed-mouth scans and keeps the fit from
+        falling short of the scan. 0 switches it off.
     landmark_weight : float
         Weight of each landmark pair, relative to one model vertex's data term, at the start
         of pass 1; it decays to zero by the end of pass 1 (landmarks guide, geometry decides).
@@ -134,6 +148,7 @@ class PersonalizeOptions(KeywordOptions):
     identity_prior_weight: float = 1.0
     expression_prior_weight: float = 1.0
     offset_weight: float = 1e-3
+    coverage_weight: float = 1.0
     landmark_weight: float = 20.0
     max_distance: tuple[float, float] = (30.0, 3.0)
     median_factor: float = 3.0
@@ -261,21 +276,29 @@ def _landmark_pairs(model: FaceModel, points: np.ndarray) -> tuple[np.ndarray, n
     return points[defined], ids[defined]
 
 
-def _combine_landmarks(corr: Correspondences, state: _ScanState, weight: float):
-    """Merge landmark pairs into the data targets: weights add, targets average."""
-    weights = corr.weights.copy()
-    targets = corr.targets.copy()
-    scan_targets = corr.scan_targets.copy()
-    if weight <= 0 or state.landmarks is None:
-        return weights, targets, scan_targets
-    ids = state.landmark_ids
-    model_frame = state.pose.inverse().apply(state.landmarks)
-    total = weights[ids] + weight
-    targets[ids] = (weights[ids, None] * targets[ids] + weight * model_frame) / total[:, None]
-    scan_targets[ids] = ((weights[ids, None] * scan_targets[ids] + weight * state.landmarks)
-                         / total[:, None])
-    weights[ids] = total
-    return weights, targets, scan_targets
+def _merge_targets(weights: np.ndarray, targets: np.ndarray, extra_weights: np.ndarray,
+                   extra_targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fold a second set of per-vertex point targets in: weights add, targets average.
+
+    ``Σ w_a‖m − a‖² + w_b‖m − b‖²`` is ``(w_a + w_b)‖m − c‖²`` plus a constant, with ``c``
+    the weighted mean, so the data term keeps one target per vertex.
+    """
+    total = weights + extra_weights
+    has = total > 0
+    merged = targets.copy()
+    merged[has] = ((weights[has, None] * targets[has] + extra_weights[has, None]
+                    * extra_targets[has]) / total[has, None])
+    return total, merged
+
+
+def _landmark_targets(state: _ScanState, n: int, weight: float):
+    """Landmark pairs as per-vertex ``(weights (n,), model-frame targets (n, 3))``."""
+    weights = np.zeros(n)
+    targets = np.zeros((n, 3))
+    if weight > 0 and state.landmarks is not None:
+        weights[state.landmark_ids] = weight
+        targets[state.landmark_ids] = state.pose.inverse().apply(state.landmarks)
+    return weights, targets
 
 
 def _bounds(model: FaceModel, options: PersonalizeOptions) -> CoefficientBounds:
@@ -298,13 +321,29 @@ class _Fitter:
     """One pass of outer iterations over all scans (thin: holds the pass's fixed data)."""
 
     def __init__(self, model: FaceModel, states: list[_ScanState], options: PersonalizeOptions,
-                 progress: ProgressCallback | None):
+                 progress: ProgressCallback | None, *, subdivide: int = 0):
+        # The pass fits ``model`` subdivided; Jacobians and instances are formed on the
+        # coarse mesh and lifted (exact for midpoint subdivision, and far cheaper).
+        self.source = model
+        self.lift = None
+        if subdivide:
+            model = model.subdivided(subdivide)
+            self.lift, faces = repeated_midpoint_subdivision(
+                self.source.faces, self.source.n_vertices, subdivide)
+            if not np.array_equal(faces, model.faces):
+                raise RuntimeError("subdivision operator and subdivided model disagree")
         self.model = model
         self.states = states
         self.options = options
         self.progress = progress
         self.operator = detail_operator(model.mean, model.faces)
         self.candidates = candidate_mask(model, options.exclude_regions)
+        self.coverage_faces = coverage_faces(model, self.candidates)
+        self.vertex_area = mean_vertex_area(model.mean, self.coverage_faces)
+        covered = model.mean[np.unique(self.coverage_faces)]
+        box = (covered.min(axis=0) - COVERAGE_MARGIN_MM, covered.max(axis=0) + COVERAGE_MARGIN_MM)
+        self.coverage = [CoverageSamples.from_scan(s.scan, s.pose, box) for s in states]
+        self.coverage_index = ClosestPoints(model.mean, self.coverage_faces)
         self.bounds = _bounds(model, options)
         self.history: list[dict] = []
         self._constant_jacobians: Jacobians | None = None
@@ -313,9 +352,8 @@ class _Fitter:
         """Jacobians at the given coefficients; computed once when the model is linear."""
         if self._constant_jacobians is not None:
             return self._constant_jacobians
-        result = Jacobians(self.model.identity_jacobian(identity, expression),
-                           self.model.expression_jacobian(identity, expression),
-                           self.operator)
+        result = Jacobians(self.source.identity_jacobian(identity, expression),
+                           self.source.expression_jacobian(identity, expression), self.lift)
         if self.model.kind == "linear":
             self._constant_jacobians = result
         return result
@@ -340,7 +378,9 @@ class _Fitter:
         return dataclasses.replace(self.bounds, pinned=np.where(pin, stacked, np.nan))
 
     def instance(self, identity, expression, offsets):
-        m = self.model.instance(identity, expression)
+        m = self.source.instance(identity, expression)
+        if self.lift is not None:
+            m = self.lift @ m
         return m if offsets is None else m + offsets
 
     def run(self, identity: np.ndarray, offsets: np.ndarray | None, *, iterations: int,
@@ -352,7 +392,7 @@ class _Fitter:
             lm_weight = landmark_schedule(it)
             terms = []
             scan_targets = []
-            for state in self.states:
+            for state, samples in zip(self.states, self.coverage, strict=True):
                 m = self.instance(identity, state.expression, offsets)
                 normals = vertex_normals(m, self.model.faces)
                 corr = find_correspondences(
@@ -365,12 +405,23 @@ class _Fitter:
                         f"{state.name}: only {corr.n_accepted} model vertices found the scan "
                         f"within {corr.threshold:.1f} mm; the scan does not look like a face "
                         f"that overlaps the model (check its units and pose)")
-                weights, targets, s_targets = _combine_landmarks(corr, state, lm_weight)
+                weights, targets = corr.weights, corr.targets
+                if o.coverage_weight > 0:
+                    cover = find_coverage_targets(
+                        self.coverage_index.moved(m), state.pose, samples,
+                        weight=o.coverage_weight * samples.area / self.vertex_area,
+                        max_distance=corr.threshold, max_angle_deg=o.max_angle_deg,
+                        unsigned_normals=state.scan.is_point_cloud)
+                    weights, targets = _merge_targets(weights, targets, cover.weights,
+                                                      cover.targets)
+                weights, targets = _merge_targets(
+                    weights, targets, *_landmark_targets(state, len(m), lm_weight))
+                s_targets = state.pose.apply(targets)
                 scan_targets.append((weights, s_targets))
                 residual = self.operator @ (m - self.model.mean)
                 jac = self.jacobians(identity, state.expression)
                 base = m - (offsets if offsets is not None else 0.0)
-                offset = base - jac.identity @ identity - jac.expression @ state.expression
+                offset = base - jac.apply(identity, state.expression)
                 terms.append(ScanTerms(
                     offset=offset, jacobians=jac, targets=targets, weights=o.data_weight * weights,
                     regularizer_weights=0.5 * o.regularizer_weight
@@ -378,7 +429,7 @@ class _Fitter:
             current = np.stack([s.expression for s in self.states])
             bounds = self._step_bounds(it, identity, current)
             if it % HESSIAN_REFRESH == 0 or self.model.kind != "linear":
-                hessian = coefficient_hessian(terms, bounds)
+                hessian = coefficient_hessian(terms, self.operator, bounds)
             if with_offsets:
                 identity, expressions, offsets = alternate_coefficients_and_offsets(
                     terms, self.operator, self.model.mean, bounds, offsets,
@@ -557,8 +608,8 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     # Pass 2: jointly with the shared offsets U*, on the (subdivided) model.
     t0 = time.perf_counter()
-    fine = model.subdivided(opts.subdivide) if opts.subdivide else model
-    fitter2 = _Fitter(fine, states, opts, progress)
+    fitter2 = _Fitter(model, states, opts, progress, subdivide=opts.subdivide)
+    fine = fitter2.model
     identity, offsets = fitter2.run(identity, np.zeros_like(fine.mean),
                                     iterations=opts.pass2_iterations, with_offsets=True,
                                     landmark_schedule=lambda it: 0.0, label="pass 2")

@@ -42,44 +42,91 @@ log = logging.getLogger(__name__)
 
 
 class Jacobians:
-    """The model Jacobians of one instance and their Laplacian details.
+    """The model Jacobians of one instance, possibly formed on a coarser mesh.
 
     Parameters
     ----------
-    identity : (N, 3, n_id)
-        ``J_θ``.
-    expression : (N, 3, n_ex)
+    identity : (n, 3, n_id)
+        ``J_θ`` on the Jacobians' mesh (mm per unit coefficient).
+    expression : (n, 3, n_ex)
         ``J_ψ``.
-    operator : (N, N) sparse
-        The detail operator ``L``; ``L J`` is computed here once.
+    lift : (N, n) sparse, optional
+        Maps the Jacobians' mesh onto the fitted one. A subdivided model's bases are exactly
+        ``lift @`` the coarse ones (midpoint subdivision), so every product the solver needs
+        is formed on the coarse mesh, e.g. ``Jᵀ M J = J_cᵀ (liftᵀ M lift) J_c``, at a
+        fraction of the cost and memory. ``None``: the identity (``n = N``).
 
     For a linear model the Jacobians are constant: build one ``Jacobians`` per pass and
     give the same object to every scan, so the solver can share the identity block.
     """
 
-    def __init__(self, identity: np.ndarray, expression: np.ndarray, operator: sp.csr_matrix):
-        self.identity = identity
-        self.expression = expression
-        self.identity_detail = jacobian_detail(operator, identity)
-        self.expression_detail = jacobian_detail(operator, expression)
-
-    @functools.cached_property
-    def single(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """float32 copies ``(J_θ, L J_θ, J_ψ, L J_ψ)`` for the Gram products."""
-        return tuple(a.astype(np.float32) for a in (
-            self.identity, self.identity_detail, self.expression, self.expression_detail))
-
-    @functools.cached_property
-    def basis(self) -> np.ndarray:
-        """``B = [J_θ | J_ψ]`` as a ``(3N, n_id + n_ex)`` matrix."""
+    def __init__(self, identity: np.ndarray, expression: np.ndarray,
+                 lift: sp.spmatrix | None = None):
+        self.identity = np.asarray(identity, dtype=np.float64)
+        self.expression = np.asarray(expression, dtype=np.float64)
         n = self.identity.shape[0]
-        return np.concatenate([self.identity, self.expression], axis=2).reshape(3 * n, -1)
+        if self.expression.shape[0] != n:
+            raise ValueError(f"identity and expression Jacobians have {n} and "
+                             f"{self.expression.shape[0]} vertices")
+        self.lift = None if lift is None else sp.csr_matrix(lift)
+        if self.lift is not None and self.lift.shape[1] != n:
+            raise ValueError(f"lift is {self.lift.shape}, the Jacobians have {n} vertices")
+        self._lift_t = None if self.lift is None else self.lift.T.tocsr()
+
+    @property
+    def n_vertices(self) -> int:
+        """Vertices ``N`` of the fitted mesh."""
+        return self.identity.shape[0] if self.lift is None else self.lift.shape[0]
+
+    @property
+    def n_identity(self) -> int:
+        return self.identity.shape[2]
+
+    @property
+    def n_expression(self) -> int:
+        return self.expression.shape[2]
+
+    def apply(self, identity: np.ndarray, expression: np.ndarray) -> np.ndarray:
+        """``J_θ θ + J_ψ ψ`` ``(N, 3)`` on the fitted mesh."""
+        out = self.identity @ identity + self.expression @ expression
+        return out if self.lift is None else self.lift @ out
+
+    def transpose(self, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(J_θᵀ r, J_ψᵀ r)``, ``(n_id,)`` and ``(n_ex,)``, for ``r`` ``(N, 3)``."""
+        r = residual if self._lift_t is None else self._lift_t @ residual
+        r = r.reshape(-1)
+        return (self.identity.reshape(-1, self.n_identity).T @ r,
+                self.expression.reshape(-1, self.n_expression).T @ r)
+
+    def coarse(self, metric: sp.spmatrix) -> sp.csr_matrix:
+        """``liftᵀ M lift``: a per-vertex metric ``(N, N)`` pulled back to the Jacobians' mesh."""
+        if self.lift is None:
+            return sp.csr_matrix(metric)
+        return (self._lift_t @ metric @ self.lift).tocsr()
+
+    @functools.cached_property
+    def single(self) -> tuple[np.ndarray, np.ndarray]:
+        """float32 ``(J_θ, J_ψ)`` flattened to ``(3n, n_id)``, ``(3n, n_ex)``, for Grams."""
+        # float32 halves the cost of the dominant products; entries keep ~1e-7 relative
+        # accuracy, far below what the Gauss-Newton iteration needs; every solve is float64.
+        return tuple(a.reshape(-1, a.shape[2]).astype(np.float32)
+                     for a in (self.identity, self.expression))
+
+    def gram(self, metric: sp.csr_matrix, left: int, right: int) -> np.ndarray:
+        """``J_leftᵀ (M ⊗ I₃) J_right`` ``(k_l, k_r)`` float64 for a metric on the
+        Jacobians' mesh (``left``/``right``: 0 identity, 1 expression)."""
+        a, b = self.single[left], self.single[right]
+        n = self.identity.shape[0]
+        # the metric acts on each coordinate alike: one sparse product on (n, 3 k) columns
+        weighted = metric.astype(np.float32) @ b.reshape(n, -1)
+        return (a.T @ weighted.reshape(3 * n, -1)).astype(np.float64)
 
     @functools.cached_property
     def basis_gram(self) -> np.ndarray:
-        """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)`` (once per pass for a linear model)."""
-        single = self.basis.astype(np.float32)  # see _weighted: float32 Gram, float64 solve
-        return (single.T @ single).astype(np.float64)
+        """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)`` of ``B = [J_θ | J_ψ]`` on the fitted mesh."""
+        identity_metric = self.coarse(sp.identity(self.n_vertices, format="csr"))
+        blocks = [[self.gram(identity_metric, i, j) for j in (0, 1)] for i in (0, 1)]
+        return np.block(blocks)
 
 
 @dataclasses.dataclass
@@ -105,27 +152,16 @@ class ScanTerms:
     weights: np.ndarray
     regularizer_weights: np.ndarray
 
-    @property
-    def identity_jacobian(self) -> np.ndarray:
-        return self.jacobians.identity
+    def metric(self, operator: sp.csr_matrix) -> sp.csr_matrix:
+        """``W + Lᵀ Ω L`` ``(N, N)``: the energy's quadratic form per coordinate."""
+        return (operator.T @ sp.diags(self.regularizer_weights) @ operator
+                + sp.diags(self.weights)).tocsr()
 
-    @property
-    def expression_jacobian(self) -> np.ndarray:
-        return self.jacobians.expression
-
-    @property
-    def identity_detail(self) -> np.ndarray:
-        return self.jacobians.identity_detail
-
-    @property
-    def expression_detail(self) -> np.ndarray:
-        return self.jacobians.expression_detail
-
-
-def jacobian_detail(operator: sp.csr_matrix, jacobian: np.ndarray) -> np.ndarray:
-    """``L J`` ``(N, 3, n)`` for a Jacobian ``(N, 3, n)``."""
-    n, _, k = jacobian.shape
-    return (operator @ jacobian.reshape(n, 3 * k)).reshape(n, 3, k)
+    def residual_force(self, operator: sp.csr_matrix, mean: np.ndarray,
+                       instance: np.ndarray) -> np.ndarray:
+        """``W (m − c) + Lᵀ Ω L (m − S)`` ``(N, 3)``: half the energy's gradient in ``m``."""
+        detail = self.regularizer_weights[:, None] * (operator @ (instance - mean))
+        return self.weights[:, None] * (instance - self.targets) + operator.T @ detail
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,37 +203,6 @@ class CoefficientBounds:
         return stack(self.identity_precision, self.expression_precision), lower, upper
 
 
-def _residuals(t: ScanTerms, operator: sp.csr_matrix, mean: np.ndarray,
-               offsets: np.ndarray | None):
-    """``c − o − u`` and ``L(o + u − S)``, both ``(N, 3)``: the residuals at ``a = 0``."""
-    data = t.targets - t.offset
-    detail = operator @ (t.offset - mean)
-    if offsets is not None:
-        data = data - offsets
-        detail = detail + operator @ offsets
-    return data, detail
-
-
-def _weighted(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """``√w · values`` as a float32 ``(3N, n)`` matrix for a Gram product."""
-    # float32 halves the cost of the dominant products; entries keep ~1e-7 relative accuracy,
-    # far below what the Gauss-Newton iteration needs, and every solve runs in float64.
-    scaled = values * np.sqrt(weights).astype(np.float32)[:, None, None]
-    return scaled.reshape(-1, values.shape[2])
-
-
-def _gram_pair(jacobian: np.ndarray, detail: np.ndarray, weights: np.ndarray,
-               regularizer_weights: np.ndarray, other: tuple | None = None):
-    """``Jᵀ W J' + (LJ)ᵀ Ω (LJ')`` where ``other = (J', LJ')`` (default ``J' = J``)."""
-    a = _weighted(jacobian, weights)
-    b = _weighted(detail, regularizer_weights)
-    if other is None:
-        return (a.T @ a + b.T @ b).astype(np.float64)
-    a2 = _weighted(other[0], weights)
-    b2 = _weighted(other[1], regularizer_weights)
-    return (a.T @ a2 + b.T @ b2).astype(np.float64)
-
-
 def normal_equations(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.ndarray,
                      bounds: CoefficientBounds, offsets: np.ndarray | None = None):
     """Dense normal equations ``H a = g`` over ``a = (θ, ψ_1..ψ_K)`` with ``U*`` fixed.
@@ -208,33 +213,34 @@ def normal_equations(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.n
         Including the priors; it does not depend on ``offsets``.
     gradient : (P,)
     """
-    return coefficient_hessian(terms, bounds), coefficient_gradient(terms, operator, mean,
-                                                                    offsets)
+    return (coefficient_hessian(terms, operator, bounds),
+            coefficient_gradient(terms, operator, mean, offsets))
 
 
-def coefficient_hessian(terms: list[ScanTerms], bounds: CoefficientBounds) -> np.ndarray:
+def coefficient_hessian(terms: list[ScanTerms], operator: sp.csr_matrix,
+                        bounds: CoefficientBounds) -> np.ndarray:
     """The ``(P, P)`` Hessian of the energy in ``a = (θ, ψ_1..ψ_K)``, priors included.
 
-    When every scan shares one identity Jacobian (a linear model), the identity block is one
-    Gram product with the scans' weights summed instead of K products.
+    Each block is ``Jᵀ (M_k ⊗ I₃) J`` with the sparse per-scan metric ``M_k = W_k + Lᵀ Ω_k L``
+    pulled back to the Jacobians' mesh (:meth:`Jacobians.coarse`). When every scan shares
+    one Jacobian (a linear model), the identity block is one product with the metrics
+    summed instead of K.
     """
     n_id, n_ex, n_scans = _sizes(terms)
     n_params = n_id + n_scans * n_ex
     hessian = np.zeros((n_params, n_params))
     shared = all(t.jacobians is terms[0].jacobians for t in terms)
-    single = [t.jacobians.single for t in terms]
+    metrics = [t.jacobians.coarse(t.metric(operator)) for t in terms]
     if shared:
-        hessian[:n_id, :n_id] = _gram_pair(single[0][0], single[0][1],
-                                           sum(t.weights for t in terms),
-                                           sum(t.regularizer_weights for t in terms))
-    for k, (t, (j_id, l_id, j_ex, l_ex)) in enumerate(zip(terms, single, strict=True)):
+        hessian[:n_id, :n_id] = terms[0].jacobians.gram(sum(metrics), 0, 0)
+    for k, (t, metric) in enumerate(zip(terms, metrics, strict=True)):
         ex = slice(n_id + k * n_ex, n_id + (k + 1) * n_ex)
         if not shared:
-            hessian[:n_id, :n_id] += _gram_pair(j_id, l_id, t.weights, t.regularizer_weights)
-        cross = _gram_pair(j_id, l_id, t.weights, t.regularizer_weights, (j_ex, l_ex))
+            hessian[:n_id, :n_id] += t.jacobians.gram(metric, 0, 0)
+        cross = t.jacobians.gram(metric, 0, 1)
         hessian[:n_id, ex] = cross
         hessian[ex, :n_id] = cross.T
-        hessian[ex, ex] = _gram_pair(j_ex, l_ex, t.weights, t.regularizer_weights)
+        hessian[ex, ex] = t.jacobians.gram(metric, 1, 1)
     precision, _, _ = bounds.stacked(n_scans)
     hessian[np.diag_indices_from(hessian)] += precision
     return hessian
@@ -244,17 +250,12 @@ def coefficient_gradient(terms: list[ScanTerms], operator: sp.csr_matrix, mean: 
                          offsets: np.ndarray | None = None) -> np.ndarray:
     """The right-hand side ``g`` ``(P,)`` of the normal equations in ``a``, ``U*`` fixed."""
     n_id, n_ex, n_scans = _sizes(terms)
-    n = len(mean)
     gradient = np.zeros(n_id + n_scans * n_ex)
     for k, t in enumerate(terms):
-        ex = slice(n_id + k * n_ex, n_id + (k + 1) * n_ex)
-        data, detail = _residuals(t, operator, mean, offsets)
-        weighted_data = (t.weights[:, None] * data).reshape(3 * n)
-        weighted_detail = (t.regularizer_weights[:, None] * detail).reshape(3 * n)
-        gradient[:n_id] += (t.identity_jacobian.reshape(3 * n, n_id).T @ weighted_data
-                            - t.identity_detail.reshape(3 * n, n_id).T @ weighted_detail)
-        gradient[ex] = (t.expression_jacobian.reshape(3 * n, n_ex).T @ weighted_data
-                        - t.expression_detail.reshape(3 * n, n_ex).T @ weighted_detail)
+        base = t.offset if offsets is None else t.offset + offsets
+        g_id, g_ex = t.jacobians.transpose(-t.residual_force(operator, mean, base))
+        gradient[:n_id] += g_id
+        gradient[n_id + k * n_ex: n_id + (k + 1) * n_ex] = g_ex
     return gradient
 
 
@@ -347,8 +348,7 @@ def _split(solution: np.ndarray, n_id: int, n_ex: int, n_scans: int):
 
 
 def _sizes(terms: list[ScanTerms]) -> tuple[int, int, int]:
-    return (terms[0].identity_jacobian.shape[2], terms[0].expression_jacobian.shape[2],
-            len(terms))
+    return terms[0].jacobians.n_identity, terms[0].jacobians.n_expression, len(terms)
 
 
 def coefficient_energy_gradient(terms: list[ScanTerms], operator: sp.csr_matrix,
@@ -357,19 +357,14 @@ def coefficient_energy_gradient(terms: list[ScanTerms], operator: sp.csr_matrix,
                                 offsets: np.ndarray | None = None) -> np.ndarray:
     """Half the gradient ``(P,)`` of the quadratic energy with respect to ``a`` at ``a``."""
     n_id, n_ex, n_scans = _sizes(terms)
-    n = len(mean)
     gradient = np.zeros(n_id + n_scans * n_ex)
     for k, (t, psi) in enumerate(zip(terms, expressions, strict=True)):
-        ex = slice(n_id + k * n_ex, n_id + (k + 1) * n_ex)
-        m = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi
+        m = t.offset + t.jacobians.apply(identity, psi)
         if offsets is not None:
             m = m + offsets
-        data = (t.weights[:, None] * (m - t.targets)).reshape(3 * n)
-        detail = (t.regularizer_weights[:, None] * (operator @ (m - mean))).reshape(3 * n)
-        gradient[:n_id] += (t.identity_jacobian.reshape(3 * n, n_id).T @ data
-                            + t.identity_detail.reshape(3 * n, n_id).T @ detail)
-        gradient[ex] = (t.expression_jacobian.reshape(3 * n, n_ex).T @ data
-                        + t.expression_detail.reshape(3 * n, n_ex).T @ detail)
+        g_id, g_ex = t.jacobians.transpose(t.residual_force(operator, mean, m))
+        gradient[:n_id] += g_id
+        gradient[n_id + k * n_ex: n_id + (k + 1) * n_ex] = g_ex
     precision, _, _ = bounds.stacked(n_scans)
     return gradient + precision * np.concatenate([identity, np.asarray(expressions).ravel()])
 
@@ -410,7 +405,7 @@ def solve_coefficients(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np
     n_id, n_ex, n_scans = _sizes(terms)
     _, lower, upper = bounds.stacked(n_scans)
     if hessian is None:
-        hessian = coefficient_hessian(terms, bounds)
+        hessian = coefficient_hessian(terms, operator, bounds)
         gradient = coefficient_gradient(terms, operator, mean, offsets)
         return _split(solve_bounded_quadratic(hessian, gradient, lower, upper), n_id, n_ex,
                       n_scans)
@@ -443,20 +438,16 @@ def _factor(matrix: sp.spmatrix):
 def offset_system(terms: list[ScanTerms], operator: sp.csr_matrix, offset_weight: float):
     """The ``u``-block ``A = Σ_k (W_k + Lᵀ Ω_k L) + μ I`` ``(N, N)`` and its solver."""
     weights = sum(t.weights for t in terms) + offset_weight
-    # Σ_k Lᵀ Ω_k L as one product of the stacked √Ω_k L.
-    stacked = sp.vstack([sp.diags(np.sqrt(t.regularizer_weights)) @ operator for t in terms])
-    block = (stacked.T @ stacked + sp.diags(weights)).tocsr()
+    regularizer = sum(t.regularizer_weights for t in terms)
+    block = (operator.T @ sp.diags(regularizer) @ operator + sp.diags(weights)).tocsr()
     return block, _factor(block)
 
 
 def _offset_rhs(terms, operator, mean, identity, expressions):
     """``g_u − H_ua a`` ``(N, 3)``: the u-block right-hand side with ``a`` fixed."""
     rhs = np.zeros_like(mean)
-    operator_t = operator.T.tocsr()
     for t, psi in zip(terms, expressions, strict=True):
-        m0 = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi
-        rhs += t.weights[:, None] * (t.targets - m0)
-        rhs -= operator_t @ (t.regularizer_weights[:, None] * (operator @ (m0 - mean)))
+        rhs -= t.residual_force(operator, mean, t.offset + t.jacobians.apply(identity, psi))
     return rhs
 
 
@@ -490,21 +481,17 @@ def solve_coefficients_and_offsets(terms: list[ScanTerms], operator: sp.csr_matr
     hessian, gradient = normal_equations(terms, operator, mean, bounds)
     _, lower, upper = bounds.stacked(n_scans)
 
-    operator_t = operator.T.tocsr()
     coupling = np.zeros((n, 3, n_params))
     gradient_u = np.zeros((n, 3))
     for k, t in enumerate(terms):
         index = np.r_[0:n_id, n_id + k * n_ex: n_id + (k + 1) * n_ex]
-        basis = np.concatenate([t.identity_jacobian, t.expression_jacobian], axis=2)
-        detail = np.concatenate([t.identity_detail, t.expression_detail], axis=2)
+        jac = t.jacobians
+        basis = np.concatenate([jac.identity, jac.expression], axis=2)
         p = len(index)
-        coupling[:, :, index] += (
-            t.weights[:, None, None] * basis
-            + (operator_t @ (t.regularizer_weights[:, None, None] * detail).reshape(n, 3 * p)
-               ).reshape(n, 3, p))
-        data, detail_res = _residuals(t, operator, mean, None)
-        gradient_u += (t.weights[:, None] * data
-                       - operator_t @ (t.regularizer_weights[:, None] * detail_res))
+        if jac.lift is not None:
+            basis = (jac.lift @ basis.reshape(basis.shape[0], -1)).reshape(n, 3, p)
+        coupling[:, :, index] += (t.metric(operator) @ basis.reshape(n, 3 * p)).reshape(n, 3, p)
+        gradient_u -= t.residual_force(operator, mean, t.offset)
     _, solve = offset_system(terms, operator, offset_weight)
 
     # One factorisation, 3P + 3 right-hand sides: X = A⁻¹ H_ua and y = A⁻¹ g_u.
@@ -555,7 +542,7 @@ def alternate_coefficients_and_offsets(terms: list[ScanTerms], operator: sp.csr_
         As :func:`solve_coefficients_and_offsets`.
     """
     if hessian is None:
-        hessian = coefficient_hessian(terms, bounds)
+        hessian = coefficient_hessian(terms, operator, bounds)
         identity, expressions = solve_coefficients(terms, operator, mean, bounds,
                                                    offsets=offsets)
     _, solve = offset_system(terms, operator, offset_weight)
@@ -591,7 +578,7 @@ def _gauge_step(terms, bounds, identity, expressions, offsets, offset_weight):
                                 n_scans * bounds.expression_precision])
     hessian = offset_weight * jac.basis_gram
     hessian[np.diag_indices_from(hessian)] += precision
-    gradient = offset_weight * (jac.basis.T @ offsets.reshape(-1)) - np.concatenate(
+    gradient = offset_weight * np.concatenate(jac.transpose(offsets)) - np.concatenate(
         [bounds.identity_precision * identity,
          bounds.expression_precision * np.sum(expressions, axis=0)])
     lower = np.concatenate([bounds.identity_lower - identity,
@@ -599,7 +586,7 @@ def _gauge_step(terms, bounds, identity, expressions, offsets, offset_weight):
     upper = np.concatenate([bounds.identity_upper - identity,
                             np.min(bounds.expression_upper - expressions, axis=0)])
     step = solve_bounded_quadratic(hessian, gradient, lower, np.maximum(upper, lower))
-    offsets = offsets - (jac.basis @ step).reshape(offsets.shape)
+    offsets = offsets - jac.apply(step[:n_id], step[n_id:])
     return identity + step[:n_id], expressions + step[n_id:], offsets
 
 
@@ -612,7 +599,7 @@ def quadratic_energy(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np.n
     energy = float(np.sum(precision * stacked**2))
     u = np.zeros_like(mean) if offsets is None else offsets
     for t, psi in zip(terms, expressions, strict=True):
-        m = t.offset + t.identity_jacobian @ identity + t.expression_jacobian @ psi + u
+        m = t.offset + t.jacobians.apply(identity, psi) + u
         diff = m - t.targets
         detail = operator @ (m - mean)
         energy += float(np.einsum("i,ij,ij->", t.weights, diff, diff))

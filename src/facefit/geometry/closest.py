@@ -7,6 +7,8 @@ at once. For point clouds the "surface" is the set of points with their tangent 
 
 from __future__ import annotations
 
+import copy
+import functools
 from dataclasses import dataclass
 
 import igl
@@ -100,16 +102,8 @@ class ClosestPoints:
             raise InvalidInputError("face indices out of range")
         self.vertices = v
         self.faces = f
-        self.kdtree = cKDTree(v)
         if len(f):
-            self._tree = igl.AABB()
-            self._tree.init(v, f)
-            a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-            cross = np.cross(b - a, c - a)
-            norm = np.linalg.norm(cross, axis=1)
-            self.face_normals = np.zeros_like(cross)
-            ok = norm > 0
-            self.face_normals[ok] = cross[ok] / norm[ok, None]
+            self._index_triangles()
             self.normals = None
             if boundary_vertices is None:
                 boundary_vertices = boundary_vertex_mask(f, len(v))
@@ -130,6 +124,38 @@ class ClosestPoints:
         if bv.shape != (len(v),):
             raise InvalidInputError(f"boundary_vertices must be ({len(v)},), got {bv.shape}")
         self.boundary_vertices = bv
+
+    def _index_triangles(self) -> None:
+        """AABB tree and unit face normals of the current vertex positions."""
+        v, f = self.vertices, self.faces
+        self._tree = igl.AABB()
+        self._tree.init(v, f)
+        cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        norm = np.linalg.norm(cross, axis=1)
+        self.face_normals = np.zeros_like(cross)
+        ok = norm > 0
+        self.face_normals[ok] = cross[ok] / norm[ok, None]
+
+    def moved(self, vertices: np.ndarray) -> ClosestPoints:
+        """The same triangle mesh with its vertices at new positions ``(V, 3)`` (mm).
+
+        Reuses what depends only on the triangles (borders), so re-indexing a deforming
+        mesh, such as a model instance during a fit, costs only the tree.
+        """
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        if v.shape != self.vertices.shape or self.is_point_cloud:
+            raise InvalidInputError(f"moved() needs a triangle mesh and {self.vertices.shape} "
+                                    f"vertices, got {v.shape}")
+        out = copy.copy(self)
+        out.vertices = v
+        out.__dict__.pop("kdtree", None)
+        out._index_triangles()
+        return out
+
+    @functools.cached_property
+    def kdtree(self) -> cKDTree:
+        """Nearest-vertex tree, built on first use (surface queries do not need it)."""
+        return cKDTree(self.vertices)
 
     @property
     def is_point_cloud(self) -> bool:
@@ -177,6 +203,32 @@ class ClosestPoints:
             self._boundary_of(fidx, closest),
             np.sqrt(np.maximum(np.asarray(sqd, dtype=np.float64), 0.0)),
         )
+
+    def locate(self, points: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Closest surface points with their triangles (meshes only; no vertex search).
+
+        Returns
+        -------
+        face_index : (Q,) int64
+        barycentric : (Q, 3) float64
+            Of the closest point in its triangle.
+        surface_point : (Q, 3) float64
+        on_boundary : (Q,) bool
+        distance : (Q,) float64
+        """
+        if self._tree is None:
+            raise InvalidInputError("locate() needs a triangle mesh, this index is a cloud")
+        q = _as_queries(points)
+        sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
+        fidx = np.asarray(fidx, dtype=np.int64)
+        closest = np.asarray(closest, dtype=np.float64)
+        tri = self.faces[fidx]
+        bary = _barycentric(closest, *(self.vertices[tri[:, k]] for k in range(3)))
+        on_edge = (bary <= BARY_TOL) & self._border_edge[fidx]
+        at_vertex = (bary >= 1.0 - BARY_TOL) & self.boundary_vertices[tri]
+        return (fidx, bary, closest, on_edge.any(1) | at_vertex.any(1),
+                np.sqrt(np.maximum(np.asarray(sqd, dtype=np.float64), 0.0)))
 
     def _boundary_of(self, fidx: np.ndarray, closest: np.ndarray) -> np.ndarray:
         """(Q,) bool: ``closest`` (in triangle ``fidx``) is on a border edge or vertex."""

@@ -43,3 +43,21 @@ def midpoint_subdivision(faces: np.ndarray, n_vertices: int) -> tuple[sp.csr_mat
     vals = np.concatenate([np.ones(n_vertices), np.full(2 * n_edges, 0.5)])
     operator = sp.csr_matrix((vals, (rows, cols)), shape=(n_vertices + n_edges, n_vertices))
     return operator, fine
+
+
+def repeated_midpoint_subdivision(faces: np.ndarray, n_vertices: int, levels: int
+                                  ) -> tuple[sp.csr_matrix, np.ndarray]:
+    """:func:`midpoint_subdivision` applied ``levels`` times, as one operator.
+
+    Returns
+    -------
+    operator : (N', N) scipy.sparse.csr_matrix
+        Coarse per-vertex data → the finest mesh (the identity for ``levels = 0``).
+    faces : (4^levels F, 3) int64
+    """
+    operator = sp.identity(n_vertices, format="csr")
+    faces = np.asarray(faces, dtype=np.int64)
+    for _ in range(int(levels)):
+        step, faces = midpoint_subdivision(faces, operator.shape[0])
+        operator = (step @ operator).tocsr()
+    return operator, faces

@@ -10,7 +10,7 @@ from facefit.fitting.correspondences import (
     find_correspondences,
     find_coverage_targets,
 )
-from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.closest import ClosestPoints, paper_distance
 from facefit.geometry.transforms import Similarity
 
 # Model frame → scan frame: scale 2.5 (e.g. a model in cm-sized units against a mm scan).
@@ -62,12 +62,38 @@ def test_targets_round_trip_through_a_scaled_pose():
     assert corr.use_plane[np.abs(scan_points[:, 2]) > 1e-6].all()
 
 
-def test_vertex_branch_wins_when_the_plane_point_is_farther():
-    # A query exactly above a grid vertex: both candidates coincide (distance ties go to the
-    # vertex); a query beyond the plane's edge projects onto the plane far from the surface.
+def test_query_above_a_vertex_targets_it():
+    # Exactly above a grid vertex both of the paper's candidates coincide.
     corr = query(np.array([[0.0, 0.0, 2.0]]))
     np.testing.assert_allclose(corr.scan_targets, [[0.0, 0.0, 0.0]], atol=1e-9)
     assert corr.distance[0] == pytest.approx(2.0 / POSE.scale)
+
+
+def test_mesh_targets_are_the_papers_minimum_of_both_candidates():
+    # A curved mesh, where closest vertex and plane projection differ: the mesh path (plane
+    # branch only) must give exactly the paper's min(‖m − t‖², ‖m − p‖²) and its argmin.
+    x, y = np.meshgrid(np.linspace(-30, 30, 13), np.linspace(-30, 30, 13))
+    v = np.c_[x.ravel(), y.ravel(), 0.02 * (x.ravel() ** 2 - 0.5 * y.ravel() ** 2)]
+    ids = np.arange(169).reshape(13, 13)
+    a, b, c, d = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel(), ids[1:, 1:].ravel(), \
+        ids[1:, :-1].ravel()
+    index = ClosestPoints(v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]))
+    rng = np.random.default_rng(5)
+    scan_points = rng.uniform([-25, -25, -8], [25, 25, 8], size=(300, 3))
+    points = POSE.inverse().apply(scan_points)
+    normals = np.tile([0.0, 0.0, 1.0], (300, 1))
+    corr = find_correspondences(points, normals, POSE, index, candidates=np.ones(300, bool),
+                                max_distance=1e3, max_angle_deg=180.0, reject_boundary=False)
+    reference = index.query(scan_points)
+    sqdist, use_plane = paper_distance(scan_points, reference)
+    expected = np.where(use_plane[:, None], reference.plane_point, reference.vertex_point)
+    # Where the closest point lies on an edge either adjacent triangle is "the closest" and
+    # the pose round trip's 1e-14 may pick the other plane; compare the unambiguous ones.
+    inside = np.all(reference.barycentric > 1e-6, axis=1)
+    assert inside.sum() > 250
+    np.testing.assert_allclose(corr.scan_targets[inside], expected[inside], atol=1e-9)
+    np.testing.assert_allclose(corr.distance[inside], np.sqrt(sqdist[inside]) / POSE.scale,
+                               atol=1e-9)
 
 
 def test_rejects_pairs_whose_closest_point_is_on_the_border():

@@ -134,18 +134,22 @@ def objective(hessian, gradient, x):
     return 0.5 * x @ hessian @ x - gradient @ x
 
 
+@pytest.mark.parametrize("guess", [False, True], ids=["cold", "random-guess"])
 @pytest.mark.parametrize("max_iterations", [50, 1], ids=["pdas", "primal-fallback"])
 @pytest.mark.parametrize("seed", range(12))
-def test_bounded_quadratic_matches_bvls_and_satisfies_kkt(seed, max_iterations):
+def test_bounded_quadratic_matches_bvls_and_satisfies_kkt(seed, max_iterations, guess):
     """Against scipy's BVLS; max_iterations=1 stops the primal-dual active-set method at
-    once, so its fallback (the primal active-set method) must reach the optimum alone."""
+    once, so its fallback (the primal active-set method) must reach the optimum alone. A
+    first guess of the active set (here a random, mostly wrong one) changes nothing."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(4, 60))
     hessian = random_spd(rng, n)
     gradient = rng.normal(scale=20.0, size=n)
     lower = np.where(rng.random(n) < 0.7, rng.uniform(-1.0, 0.0, n), -np.inf)
     upper = np.where(rng.random(n) < 0.7, rng.uniform(0.0, 1.0, n), np.inf)
-    x = solve_bounded_quadratic(hessian, gradient, lower, upper, max_iterations=max_iterations)
+    active = (rng.random(n) < 0.3, rng.random(n) < 0.3) if guess else None
+    x = solve_bounded_quadratic(hessian, gradient, lower, upper, max_iterations=max_iterations,
+                                active=active)
     reference = bvls(hessian, gradient, lower, upper)
     f, f_ref = objective(hessian, gradient, x), objective(hessian, gradient, reference)
     assert f <= f_ref + 1e-9 * abs(f_ref)

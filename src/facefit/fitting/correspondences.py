@@ -96,10 +96,26 @@ def find_correspondences(points: np.ndarray, normals: np.ndarray, pose: Similari
     n = len(points)
     ids = np.flatnonzero(candidates)  # masked vertices are never queried
     query = pose.apply(points[ids])
-    result = index.query(query)
-    sqdist, plane = paper_distance(query, result)
     scan_targets = np.zeros((n, 3))
-    scan_targets[ids] = np.where(plane[:, None], result.plane_point, result.vertex_point)
+    if index.is_point_cloud:
+        result = index.query(query)
+        sqdist, plane = paper_distance(query, result)
+        scan_targets[ids] = np.where(plane[:, None], result.plane_point, result.vertex_point)
+        scan_normals, on_boundary = result.normal, result.on_boundary
+    else:
+        # On a triangle mesh the plane of the closest triangle contains the closest surface
+        # point, so ‖m − p‖ ≤ dist(m, surface) ≤ ‖m − t‖: the paper's minimum is always the
+        # plane branch (up to ties, where the distances agree) and the closest-vertex search
+        # can be skipped.
+        face, _, closest, on_boundary, _ = index.locate(query)
+        scan_normals = index.face_normals[face]
+        offset = np.einsum("ij,ij->i", query - closest, scan_normals)
+        scan_targets[ids] = query - offset[:, None] * scan_normals
+        # degenerate triangles have no normal: their closest point is the target
+        degenerate = ~np.any(scan_normals != 0, axis=1)
+        scan_targets[ids[degenerate]] = closest[degenerate]
+        sqdist = np.einsum("ij,ij->i", query - scan_targets[ids], query - scan_targets[ids])
+        plane = np.ones(len(ids), dtype=bool)
     targets = np.zeros((n, 3))
     targets[ids] = pose.inverse().apply(scan_targets[ids])
     distance = np.full(n, np.inf)
@@ -107,13 +123,13 @@ def find_correspondences(points: np.ndarray, normals: np.ndarray, pose: Similari
     use_plane = np.zeros(n, dtype=bool)
     use_plane[ids] = plane
 
-    scan_normals = result.normal @ pose.rotation  # rotate into the model frame (Rᵀ n)
+    scan_normals = scan_normals @ pose.rotation  # rotate into the model frame (Rᵀ n)
     cosine = np.einsum("ij,ij->i", normals[ids], scan_normals)
     if unsigned_normals:
         cosine = np.abs(cosine)
     good = np.isfinite(distance[ids]) & (cosine >= np.cos(np.radians(max_angle_deg)))
     if reject_boundary:
-        good &= ~result.on_boundary
+        good &= ~on_boundary
     ok = np.zeros(n, dtype=bool)
     ok[ids] = good
     threshold = float(max_distance)

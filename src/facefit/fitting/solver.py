@@ -260,13 +260,15 @@ def coefficient_gradient(terms: list[ScanTerms], operator: sp.csr_matrix, mean: 
 
 
 def solve_bounded_quadratic(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
-                            upper: np.ndarray, *, max_iterations: int = 50) -> np.ndarray:
+                            upper: np.ndarray, *, max_iterations: int = 50,
+                            active: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Exact minimiser of ``½ aᵀ H a − gᵀ a`` subject to ``lower ≤ a ≤ upper``.
 
     The primal–dual active-set method (Hintermüller, Ito & Kunisch 2002): guess which
     variables sit on a bound from the current point and multipliers, solve for the free
     ones with the others clamped, repeat until the guess no longer changes, at which point
-    the KKT conditions hold exactly. It usually needs a handful of dense solves.
+    the KKT conditions hold exactly. It usually needs a handful of dense solves, and one or
+    two from a good first guess.
 
     Parameters
     ----------
@@ -274,6 +276,9 @@ def solve_bounded_quadratic(hessian: np.ndarray, gradient: np.ndarray, lower: np
     gradient : (P,)
     lower, upper : (P,)
         Bounds (``∓inf`` where unbounded).
+    active : ((P,) bool, (P,) bool), optional
+        First guess of the variables at their lower and upper bounds (e.g. those at a bound
+        before this step); the solution does not depend on it, only the work does.
     """
     n = len(gradient)
 
@@ -288,23 +293,35 @@ def solve_bounded_quadratic(hessian: np.ndarray, gradient: np.ndarray, lower: np
         x[free] = la.cho_solve(factor, rhs, check_finite=False)
         return x
 
-    x = solve_free(np.ones(n, bool), np.zeros(n))
-    if np.all(x >= lower) and np.all(x <= upper):
-        return x
+    def clamped_solve(at_lower, at_upper, x):
+        x = solve_free(~(at_lower | at_upper), np.where(at_lower, lower,
+                                                        np.where(at_upper, upper, x)))
+        multiplier = hessian @ x - gradient
+        multiplier[~(at_lower | at_upper)] = 0.0
+        return x, multiplier
+
+    if active is None:
+        x = solve_free(np.ones(n, bool), np.zeros(n))
+        if np.all(x >= lower) and np.all(x <= upper):
+            return x
+        multiplier = np.zeros(n)
+        at_lower = at_upper = np.zeros(n, bool)
+        checked = False  # the all-free guess was just rejected; no fixed point to test yet
+    else:
+        at_lower = np.isfinite(lower) & np.asarray(active[0], bool)
+        at_upper = np.isfinite(upper) & np.asarray(active[1], bool) & ~at_lower
+        x, multiplier = clamped_solve(at_lower, at_upper, np.zeros(n))
+        checked = True
     # c only balances primal and dual units; the method's fixed point does not depend on it
     c = float(np.mean(np.diag(hessian)))
-    multiplier = np.zeros(n)
-    at_lower = at_upper = np.zeros(n, bool)
     for _ in range(max_iterations):
         new_lower = np.isfinite(lower) & (multiplier + c * (lower - x) > 0)
         new_upper = np.isfinite(upper) & (multiplier + c * (upper - x) < 0) & ~new_lower
-        if np.array_equal(new_lower, at_lower) and np.array_equal(new_upper, at_upper) and _:
+        if checked and np.array_equal(new_lower, at_lower) and np.array_equal(new_upper,
+                                                                              at_upper):
             break
-        at_lower, at_upper = new_lower, new_upper
-        start = np.where(at_lower, lower, np.where(at_upper, upper, x))
-        x = solve_free(~(at_lower | at_upper), start)
-        multiplier = hessian @ x - gradient
-        multiplier[~(at_lower | at_upper)] = 0.0
+        at_lower, at_upper, checked = new_lower, new_upper, True
+        x, multiplier = clamped_solve(at_lower, at_upper, x)
     else:
         # PDAS can cycle on problems far from an M-matrix; finish with the monotone
         # primal active-set method from the point reached.
@@ -315,10 +332,11 @@ def solve_bounded_quadratic(hessian: np.ndarray, gradient: np.ndarray, lower: np
 
 def _primal_active_set(hessian, gradient, lower, upper, x, solve_free,
                        max_iterations: int = 500) -> np.ndarray:
-    """Classical primal active-set iterations from a feasible ``x`` (monotone, slower)."""
+    """Primal active-set iterations from a feasible ``x`` (monotone, slower than PDAS)."""
     bounded = np.isfinite(lower) | np.isfinite(upper)
     at_lower = bounded & (x <= lower)
     at_upper = bounded & (x >= upper)
+    bold = True
     for _ in range(max_iterations):
         free = ~(at_lower | at_upper)
         direction = solve_free(free, x) - x
@@ -332,13 +350,23 @@ def _primal_active_set(hessian, gradient, lower, upper, x, solve_free,
             blocking = free & (limits <= alpha + 1e-12)
             at_upper = at_upper | (blocking & (direction > 0))
             at_lower = at_lower | (blocking & (direction < 0))
+            bold = alpha > 1e-12
             continue
         grad = hessian @ x - gradient
         release = (at_lower & (grad < -1e-10)) | (at_upper & (grad > 1e-10))
         if not release.any():
             return x
-        worst = int(np.argmax(np.abs(grad) * release))
-        at_lower[worst] = at_upper[worst] = False
+        if not bold:
+            # a bold release just led nowhere (a released variable was pushed straight
+            # back by the others): release only the worst, which must move inwards
+            release = np.arange(len(x)) == int(np.argmax(np.abs(grad) * release))
+        # Otherwise release every bound whose multiplier has the wrong sign at once: the
+        # minimiser over the larger free set lies downhill from x, so the energy keeps
+        # falling, at far fewer solves than one release per step (from ψ = 0, with every
+        # blendshape weight at its bound, that would be hundreds).
+        at_lower &= ~release
+        at_upper &= ~release
+        bold = True
     log.warning("bounded solve stopped after %d active-set iterations", max_iterations)
     return x
 
@@ -412,7 +440,9 @@ def solve_coefficients(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np
     current = np.concatenate([identity, np.asarray(expressions).ravel()])
     gradient = coefficient_energy_gradient(terms, operator, mean, bounds, identity,
                                            expressions, offsets)
-    step = solve_bounded_quadratic(hessian, -gradient, lower - current, upper - current)
+    # coefficients at a bound now mostly stay there: a first guess that saves PDAS rounds
+    step = solve_bounded_quadratic(hessian, -gradient, lower - current, upper - current,
+                                   active=(current <= lower, current >= upper))
     return _split(current + step, n_id, n_ex, n_scans)
 
 

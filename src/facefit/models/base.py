@@ -15,6 +15,7 @@ Conventions
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
@@ -258,7 +259,11 @@ class FaceModel(ABC):
         mean = np.asarray(mean, dtype=np.float64)
         if mean.shape != self.mean.shape:
             raise InvalidInputError(f"new mean must have shape {self.mean.shape}, got {mean.shape}")
-        clone = self._map_vertices(sp.identity(self.n_vertices, format="csr"), self.faces)
+        # the bases are never modified in place, so the copy shares them
+        clone = copy.copy(self)
+        clone.regions = dict(self.regions)
+        clone.landmarks = dict(self.landmarks)
+        clone.metadata = copy.deepcopy(self.metadata)
         clone.mean = mean.copy()
         if identity is not None:
             clone.identity = self.identity_vector(identity)

@@ -37,7 +37,7 @@ def test_demo_writes_loadable_models(demo_out):
     assert identity.n_vertices == default.n_vertices
     # the personalised model lives on the once-subdivided mesh (the default `subdivide=1`)
     assert personalized.n_vertices == default.subdivided(1).n_vertices
-    assert personalized.n_expression == default.n_expression == 86  # 52 ARKit + 34 MakeHuman
+    assert personalized.n_expression == default.n_expression == 52
     assert (demo_out / "report.html").read_text().count("data:image/png;base64,") >= 6
 
 

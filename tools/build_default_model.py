@@ -43,18 +43,13 @@ from scipy.sparse.csgraph import connected_components
 
 log = logging.getLogger("build_default_model")
 
-BUILD_SCRIPT_VERSION = "2"
+BUILD_SCRIPT_VERSION = "1"
 ANNY_VERSION = "0.6.2"
 WHEEL_NAME = f"anny-{ANNY_VERSION}-py3-none-any.whl"
 DM_TO_MM = 100.0
 N_BODY = 13380  # vertices 0..13379 of hm08 are the body; the rest is helper geometry
 MPFB = "anny/data/mpfb2"
 FACEUNITS = "anny/data/faceunits01/targets/faceunits"
-# MakeHuman's own expression units, one set per ethnicity; the base mesh is the equal mix of
-# the three, so each unit is the average of its three variants (what MakeHuman applies to it)
-EXPRESSION_UNITS = f"{MPFB}/targets/expression/units"
-EXPRESSION_UNIT_GROUPS = ("african", "asian", "caucasian")
-EXPRESSION_UNIT_PREFIX = "mh-"
 HEAD_TARGET_FOLDERS = ("head", "nose", "mouth", "chin", "cheek", "eyes", "ears", "eyebrows",
                        "forehead", "neck")
 ARKIT_NAMES = (
@@ -309,19 +304,6 @@ def head_sliders(wheel: Wheel) -> list[Slider]:
                 sliders.append(Slider(f"{folder}/{name}", negative and f"{folder}/{negative}",
                                       f"{folder}/{positive}"))
     return sorted(sliders, key=lambda s: s.name)
-
-
-def expression_unit_names(wheel: Wheel) -> list[str]:
-    """The MakeHuman expression units present for every ethnicity, sorted."""
-    per_group = []
-    for group in EXPRESSION_UNIT_GROUPS:
-        prefix = f"{EXPRESSION_UNITS}/{group}/"
-        per_group.append({n[len(prefix):-len(".target.gz")] for n in wheel.names
-                          if n.startswith(prefix) and n.endswith(".target.gz")})
-    names = sorted(set.intersection(*per_group))
-    if not names or any(g != set(names) for g in per_group):
-        raise ValueError(f"the expression unit sets of {EXPRESSION_UNIT_GROUPS} differ")
-    return names
 
 
 def load_targets(wheel: Wheel, paths: list[str], source_ids: np.ndarray,
@@ -719,12 +701,6 @@ def build_model(wheel_path: Path):
 
     expressions = load_targets(wheel, [f"{FACEUNITS}/{name}.target" for name in ARKIT_NAMES],
                                mesh.source_ids, n_source)
-    units = expression_unit_names(wheel)
-    unit_offsets = np.mean([load_targets(wheel, [f"{EXPRESSION_UNITS}/{group}/{u}.target.gz"
-                                                 for u in units], mesh.source_ids, n_source)
-                            for group in EXPRESSION_UNIT_GROUPS], axis=0)
-    expressions = np.concatenate([expressions, unit_offsets])
-    expression_names = list(ARKIT_NAMES) + [EXPRESSION_UNIT_PREFIX + u for u in units]
 
     remap = np.full(n_source, -1, dtype=np.int64)
     remap[mesh.source_ids] = np.arange(n)
@@ -743,10 +719,9 @@ def build_model(wheel_path: Path):
     metadata = {
         "name": "default",
         "description": "CC0 MakeHuman hm08 head with a PCA identity space from the MakeHuman "
-                       "head modelling and macro targets, the 52 ARKit face units and "
-                       f"MakeHuman's {len(units)} expression units",
+                       "head modelling and macro targets and the 52 ARKit face units",
         "source": f"anny=={ANNY_VERSION} wheel: anny/data/mpfb2 (MakeHuman hm08 base mesh, "
-                  "modelling, macro and expression-unit targets; CC0 1.0) and anny/data/faceunits01 (Face "
+                  "modelling and macro targets; CC0 1.0) and anny/data/faceunits01 (Face "
                   "Units asset pack by Mika Suominen; CC0 1.0); anny's UV segmentation "
                   "(anny/data/segmentation) only decided which hm08 quads to keep. No anny "
                   "code (Apache-2.0) is used.",
@@ -779,11 +754,7 @@ def build_model(wheel_path: Path):
             "dropped_sliders": identity.dropped,
         },
         "expression": {
-            "coefficients": "blendshape weights in [0, 1], additive offsets: first the 52 "
-                            "ARKit face units by their ARKit names, then MakeHuman's "
-                            f"expression units ('{EXPRESSION_UNIT_PREFIX}<unit>', each the "
-                            "average of its african, asian and caucasian variants), which "
-                            "widen the expression space (jaw, lips, cheeks) the fits reach",
+            "coefficients": "ARKit blendshape weights in [0, 1], additive offsets",
             "note": "tongueOut moves only the tongue helper, which is not part of this mesh, "
                     "so its offsets are zero",
         },
@@ -798,9 +769,9 @@ def build_model(wheel_path: Path):
         rounded(identity.basis),
         rounded(expressions.transpose(1, 2, 0)),
         identity_names=[f"identity{k:03d}" for k in range(identity.basis.shape[2])],
-        expression_names=expression_names,
+        expression_names=list(ARKIT_NAMES),
         identity_prior=CoefficientPrior.gaussian(np.ones(identity.basis.shape[2])),
-        expression_prior=CoefficientPrior.bounded(len(expression_names)),
+        expression_prior=CoefficientPrior.bounded(len(ARKIT_NAMES)),
         landmarks={"ibug68": landmarks},
         regions={name: np.flatnonzero(mask) for name, mask in sorted(regions.items())},
         metadata=metadata,
@@ -828,9 +799,8 @@ def write_pictures(model, folder: Path) -> None:
     shows = [("neutral", {}), ("jawOpen", {"jawOpen": 1}),
              ("mouthSmile L+R", {"mouthSmileLeft": 1, "mouthSmileRight": 1}),
              ("eyeBlink L+R", {"eyeBlinkLeft": 1, "eyeBlinkRight": 1}),
-             ("browInnerUp", {"browInnerUp": 1}),
-             ("mh-mouth-open (MakeHuman unit)", {"mh-mouth-open": 1})]
-    fig, axes = plt.subplots(1, len(shows), figsize=(13, 3.0), dpi=90)
+             ("browInnerUp", {"browInnerUp": 1})]
+    fig, axes = plt.subplots(1, len(shows), figsize=(11, 3.0), dpi=90)
     for ax, (title, weights) in zip(axes, shows, strict=True):
         render(ax, model.instance(expression=weights), model.faces, azimuth_deg=20.0)
         ax.set_title(title, fontsize=9)

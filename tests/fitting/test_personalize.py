@@ -323,3 +323,28 @@ def test_undefined_landmarks_are_skipped(model, person):
     result = personalize(model, person["scans"], landmarks, **FAST)
     assert all(np.isfinite(result.identity))
     assert result.fits[0].metrics["personalized"]["fit_to_scan"]["rms"] < 0.5
+
+
+def test_scan_points_close_a_masked_gap_the_model_has(model):
+    """A model whose "mouth" is a slit 4 mm deep (masked: no vertex of it seeks the scan) fit
+    to a person whose mouth is closed: only the scan-to-model term can close the slit."""
+    unit = unit_directions(model.mean)
+    slit = np.flatnonzero((np.abs(unit[:, 0]) < 0.3) & (np.abs(unit[:, 1] + 0.3) < 0.05))
+    grooved = model.mean - 4.0 * vertex_normals(model.mean, model.faces) * np.isin(
+        np.arange(model.n_vertices), slit)[:, None]
+    slit_model = model.with_mean(grooved)
+    slit_model.regions = {**model.regions, "mouth_interior": slit}
+    person = make_person(model, detail_mm=0.0)  # the smooth, closed-mouth truth
+    errors = {}
+    for weight in (0.0, 1.0):
+        result = personalize(slit_model, person["scans"], person["landmarks"], **FAST,
+                             coverage_weight=weight)
+        k = 0
+        truth_in_scan = POSES[k].apply(person["truths"][k][slit])
+        fit = result.fits[k]
+        errors[weight] = points_to_surface(truth_in_scan, fit.pose.apply(
+            fit.personalized_vertices), result.model.faces)
+    # Measured (median over the slit, per scan): 3.0-3.5 mm deep without the term, 0.17-0.18
+    # mm with it; the bounds leave room for solver changes while telling the two apart.
+    assert np.median(errors[0.0]) > 1.5
+    assert np.median(errors[1.0]) < 0.5

@@ -20,7 +20,6 @@ REPO = Path(__file__).resolve().parents[2]
 BUILD_SCRIPT = REPO / "tools" / "build_default_model.py"
 WHEEL_NAME = "anny-0.6.2-py3-none-any.whl"
 ARKIT = sorted(ARKIT_NAMES)  # the model keeps the 52 ARKit names in alphabetical order
-N_MAKEHUMAN_UNITS = 34  # MakeHuman's expression units (targets/expression/units/<ethnicity>)
 # iBUG left/right pairs (subject's right listed first)
 PAIRS = np.array([(k, 16 - k) for k in range(8)] + [
     (17, 26), (18, 25), (19, 24), (20, 23), (21, 22), (31, 35), (32, 34), (36, 45), (37, 44),
@@ -61,9 +60,7 @@ def test_sizes_and_names(model):
     assert isinstance(model, LinearFaceModel)
     # a moderate resolution: fitting runs on it, optionally subdivided once
     assert 3000 <= model.n_vertices <= 15000
-    assert model.expression_names[:52] == ARKIT
-    units = model.expression_names[52:]
-    assert len(units) == N_MAKEHUMAN_UNITS and all(n.startswith("mh-") for n in units)
+    assert model.expression_names == ARKIT
     assert np.all(model.expression_prior.lower == 0) and np.all(model.expression_prior.upper == 1)
     assert np.all(model.identity_prior.sigma == 1)
     assert model.n_identity == model.metadata["identity"]["components"]
@@ -208,21 +205,6 @@ def test_jaw_open_moves_the_chin_down(model):
     # the upper face stays put
     upper = model.mean[:, 1] > 0
     assert np.abs(shift[upper]).max() < 1.0
-
-
-def test_makehuman_units_move_the_face(model):
-    lm = model.landmarks["ibug68"]
-    units = [n for n in model.expression_names if n.startswith("mh-")]
-    offsets = model.expression_basis[:, :, model.n_expression - len(units):]
-    motion = np.linalg.norm(offsets, axis=1)  # (N, units) mm at weight 1
-    # every unit does something visible (the smallest, nose-compression, ~1.4 mm), most of
-    # it on the face
-    assert np.all(motion.max(axis=0) > 1.0)
-    on_face = motion[model.regions["face"]].max(axis=0) / motion.max(axis=0)
-    assert np.median(on_face) > 0.9
-    # mouth-open drops the lower lip by about as much as ARKit jawOpen (both ~30 mm)
-    drop = -model.expression_basis[lm[57], 1, model.expression_names.index("mh-mouth-open")]
-    assert 15 < drop < 45
 
 
 def test_blinks_close_the_eyelids(model):

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from facefit.geometry.closest import ClosestPoints, paper_distance
+from facefit.geometry.scan import triangle_areas
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
@@ -218,9 +219,7 @@ class CoverageSamples:
 def _scan_area(scan) -> float:
     """Surface area (mm²) of a mesh; for a cloud, points times squared mean spacing."""
     if not scan.is_point_cloud:
-        v, f = scan.vertices, scan.faces
-        return float(0.5 * np.linalg.norm(
-            np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        return float(triangle_areas(scan.vertices, scan.faces).sum())
     from scipy.spatial import cKDTree
 
     spacing, _ = cKDTree(scan.vertices).query(scan.vertices, k=2)
@@ -229,9 +228,7 @@ def _scan_area(scan) -> float:
 
 def mean_vertex_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Surface area per vertex (mm²) of the vertices the triangles ``faces`` use."""
-    v = vertices
-    area = 0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]],
-                                         v[faces[:, 2]] - v[faces[:, 0]]), axis=1).sum()
+    area = triangle_areas(vertices, faces).sum()
     return float(area / max(len(np.unique(faces)), 1))
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
+from facefit.geometry.scan import triangle_areas
 
 __all__ = ["detail", "laplacian", "mass_matrix"]
 
@@ -138,7 +139,7 @@ def mass_matrix(
         Diagonal, entries in mm², summing to the surface area.
     """
     v, f = _check_mesh(vertices, faces)
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area = triangle_areas(v, f)
     bary = np.bincount(f.reshape(-1), weights=np.repeat(area / 3.0, 3), minlength=len(v))
     if kind == "barycentric":
         diag = bary

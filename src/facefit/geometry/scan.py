@@ -382,7 +382,7 @@ def _keep_main_components(
     n_comp, labels = connected_components(adjacency, directed=False)
     used = np.zeros(n, dtype=bool)
     used[f.reshape(-1)] = True
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area = triangle_areas(v, f)
     comp_area = np.bincount(labels[f[:, 0]], weights=area, minlength=n_comp)
     main = int(np.argmax(comp_area))
     lo, hi = v[labels == main].min(0), v[labels == main].max(0)
@@ -428,6 +428,15 @@ def _orient_outwards(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
         log.info("%s: triangles were wound inwards; flipped them", where)
         return f[:, ::-1].copy()
     return f
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Areas ``(F,)`` of the triangles ``faces`` ``(F, 3)`` over ``vertices`` ``(V, 3)``
+    (squared units of the vertices)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
+                                axis=1)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -154,3 +154,23 @@ def test_invalid_inputs():
     cp = ClosestPoints(v, f)
     with pytest.raises(InvalidInputError):
         cp.query(np.array([[np.nan, 0, 0]]))
+
+
+def test_locate_and_moved_agree_with_a_fresh_full_query():
+    v, f = with_hole(*noisy_sphere(3))
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(400, 3)) * 90.0
+    index = ClosestPoints(v, f)
+    # a deformed copy of the same triangles: moved() must answer as a fresh index does
+    bent = v * np.array([1.2, 0.9, 1.0]) + 2.0 * np.sin(v[:, [1]] / 20.0)
+    for tree, vertices in ((index, v), (index.moved(bent), bent)):
+        fresh = ClosestPoints(vertices, f).query(q)
+        face, bary, point, on_border, distance = tree.locate(q)
+        np.testing.assert_allclose(distance, fresh.distance, atol=1e-9)  # exact up to rounding
+        np.testing.assert_allclose(point, fresh.surface_point, atol=1e-9)
+        np.testing.assert_array_equal(on_border, fresh.on_boundary)
+        corners = vertices[f[face]]
+        np.testing.assert_allclose(np.einsum("qk,qkc->qc", bary, corners), point, atol=1e-9)
+    assert index.moved(bent).vertices is not index.vertices
+    with pytest.raises(InvalidInputError, match="moved"):
+        index.moved(bent[:-1])

@@ -7,6 +7,10 @@ dropped when the closest point lies on a scan border (the model runs past a hole
 edge of the scan), when the normals disagree by more than ``max_angle_deg``, when the
 distance exceeds a robust threshold (a multiple of the median, annealed by the caller), or
 when the model vertex is masked (eye and mouth cavities, ...).
+
+The scan-to-model direction (:func:`find_coverage_targets`) completes it: a fixed sample of
+scan points pulls the closest points of the model's face and mouth interior, folded onto
+the triangles' vertices so the data term keeps one point target per vertex.
 """
 
 from __future__ import annotations

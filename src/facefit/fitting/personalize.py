@@ -7,9 +7,10 @@ similarity pose per scan, and per-vertex offsets ``U*`` shared by all scans, min
 
 in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``; (2) jointly over
 ``θ, ψ_1..ψ_K``, ``U*`` and the poses, optionally on a subdivided model so ``U*`` can hold
-detail finer than the model mesh. Each outer iteration refreshes the correspondences and the
-IRLS weights, takes the exact shape step of :mod:`facefit.fitting.solver` with the poses
-fixed, then an exact similarity step (weighted Umeyama) per scan with the shape fixed.
+detail finer than the model mesh. Each outer iteration refreshes the correspondences (model
+to scan, plus the scan-to-model pull that closes gaps the model has, such as parted lips)
+and the IRLS weights, takes the exact shape step of :mod:`facefit.fitting.solver` with the
+poses fixed, then an exact similarity step (weighted Umeyama) per scan with the shape fixed.
 """
 
 from __future__ import annotations

@@ -19,6 +19,10 @@ is then quadratic and is minimised exactly:
   right-hand sides of ``A⁻¹ H_ua``); :func:`alternate_coefficients_and_offsets`, used by
   the fit, reaches the same minimiser by exact block steps with 3 right-hand sides.
 
+The dense blocks are ``Jᵀ (M_k ⊗ I₃) J`` with the sparse per-scan metric
+``M_k = W_k + Lᵀ Ω_k L``, formed on the coarse mesh when the fitted model is a subdivided one
+(:class:`Jacobians` with a ``lift``).
+
 Box bounds on coefficients (blendshape weights in ``[0, 1]``) are handled exactly on the
 small dense (reduced) system by a primal–dual active-set method
 (:func:`solve_bounded_quadratic`). A bilinear (multilinear) model is stepped one block at

@@ -146,6 +146,8 @@ class ClosestPoints:
         if v.shape != self.vertices.shape or self.is_point_cloud:
             raise InvalidInputError(f"moved() needs a triangle mesh and {self.vertices.shape} "
                                     f"vertices, got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise InvalidInputError("vertices contain NaN or inf")
         out = copy.copy(self)
         out.vertices = v
         out.__dict__.pop("kdtree", None)

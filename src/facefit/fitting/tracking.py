@@ -362,7 +362,7 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
         if (pose is None or frame_landmarks is not None or median > opts.warm_start_max_median
                 or accepted < 0.5):
             reinitialised = True
-            start = _initial_frame_pose(model, scan, frame_landmarks)
+            start = _initial_frame_pose(model, scan, frame_landmarks, index)
             # a fresh start is a new take: no temporal pull towards the previous frame
             pose_w, psi_w, median, accepted = tracker.fit(
                 index, scan, start, model.expression_vector(), None,
@@ -388,13 +388,14 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
                           time.perf_counter() - t_start)
 
 
-def _initial_frame_pose(model: FaceModel, scan: Scan, landmarks) -> Similarity:
+def _initial_frame_pose(model: FaceModel, scan: Scan, landmarks,
+                        index: ClosestPoints) -> Similarity:
     if landmarks is not None:
         if "ibug68" not in model.landmarks:
             raise InvalidInputError(f"landmarks given but model {model.name!r} has no 'ibug68'")
         landmark_rows(len(landmarks))
         return landmark_pose(model, landmarks * scan.to_mm)
-    return automatic_pose(model, scan, ClosestPoints.from_scan(scan), str(scan.path or "frame"))
+    return automatic_pose(model, scan, index, str(scan.path or "frame"))
 
 
 POSE_COLUMNS = ("scale", "rotvec_x", "rotvec_y", "rotvec_z",

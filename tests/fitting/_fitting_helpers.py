@@ -73,6 +73,18 @@ def face_model(subdivisions: int = 4, n_identity: int = 6, seed: int = 0) -> Lin
     )
 
 
+def bilinear_samples(base: LinearFaceModel, rng: np.random.Generator) -> np.ndarray:
+    """``(N, 3, 6, 5)`` meshes of a truly bilinear data tensor (6 identities × 5 expressions,
+    the first expression neutral) mixed from ``base``'s bases; an additive tensor would make
+    the Tucker model degenerate."""
+    mix = rng.normal(size=(base.n_identity + base.n_expression, 4, 3))
+    basis = np.concatenate([base.identity_basis, base.expression_basis], axis=2)
+    core = np.einsum("vck,kie->vcie", basis, mix) / 2
+    thetas = rng.normal(size=(6, 4))
+    psis = np.vstack([[1.0, 0.0, 0.0], rng.normal(size=(4, 3))])
+    return base.mean[:, :, None, None] + np.einsum("vcie,ai,be->vcab", core, thetas, psis)
+
+
 def person_detail(model: LinearFaceModel, amplitude: float = 1.5) -> np.ndarray:
     """(N, 3) smooth offsets (mm) along the normals that the model's modes cannot reach."""
     # Directions from the centre: smooth on the surface (the nose only bends them a little).

@@ -19,6 +19,7 @@ from _fitting_helpers import (
     AXES_MM,
     EXPRESSIONS,
     POSES,
+    bilinear_samples,
     face_model,
     person_detail,
     rotation_angle_deg,
@@ -196,14 +197,7 @@ def test_masked_region_gets_no_data_weight(model):
 
 
 def test_multilinear_model_path(model):
-    # A truly bilinear data tensor (an additive one makes the Tucker model degenerate).
-    rng = np.random.default_rng(8)
-    mix = rng.normal(size=(model.n_identity + model.n_expression, 4, 3))
-    basis = np.concatenate([model.identity_basis, model.expression_basis], axis=2)
-    core = np.einsum("vck,kie->vcie", basis, mix) / 2
-    thetas = rng.normal(size=(6, 4))
-    psis = np.vstack([[1.0, 0.0, 0.0], rng.normal(size=(4, 3))])
-    samples = model.mean[:, :, None, None] + np.einsum("vcie,ai,be->vcab", core, thetas, psis)
+    samples = bilinear_samples(model, np.random.default_rng(8))
     tucker = hosvd_model(samples, model.faces, ranks=(5, 4), landmarks=model.landmarks,
                          regions=model.regions)
     ids = np.array(tucker.metadata["training_identity_coefficients"])

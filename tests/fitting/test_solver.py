@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import scipy.linalg as la
-from _fitting_helpers import face_model, person_detail
+from _fitting_helpers import bilinear_samples, face_model, person_detail
 from scipy.optimize import lsq_linear
 
 from facefit.fitting.energies import charbonnier_weights, detail_operator
@@ -308,12 +308,7 @@ def multilinear():
     """A HOSVD model of a truly bilinear data tensor, its targets and the truth."""
     base = face_model(subdivisions=3)
     rng = np.random.default_rng(4)
-    mix = rng.normal(size=(base.n_identity + base.n_expression, 4, 3))
-    basis = np.concatenate([base.identity_basis, base.expression_basis], axis=2)
-    core = np.einsum("vck,kie->vcie", basis, mix) / 2
-    thetas = rng.normal(size=(6, 4))
-    psis = np.vstack([[1.0, 0.0, 0.0], rng.normal(size=(4, 3))])
-    samples = base.mean[:, :, None, None] + np.einsum("vcie,ai,be->vcab", core, thetas, psis)
+    samples = bilinear_samples(base, rng)
     model = hosvd_model(samples, base.faces, ranks=(5, 4))  # full ranks: exact
     ids = np.array(model.metadata["training_identity_coefficients"])
     exs = np.array(model.metadata["training_expression_coefficients"])

@@ -342,8 +342,8 @@ class _Fitter:
         self.coverage_faces = coverage_faces(model, self.candidates)
         self.vertex_area = mean_vertex_area(model.mean, self.coverage_faces)
         covered = model.mean[np.unique(self.coverage_faces)]
-        box = (covered.min(axis=0) - COVERAGE_MARGIN_MM, covered.max(axis=0) + COVERAGE_MARGIN_MM)
-        self.coverage = [CoverageSamples.from_scan(s.scan, s.pose, box) for s in states]
+        self.coverage_box = (covered.min(axis=0) - COVERAGE_MARGIN_MM,
+                             covered.max(axis=0) + COVERAGE_MARGIN_MM)
         self.coverage_index = ClosestPoints(model.mean, self.coverage_faces)
         self.bounds = _bounds(model, options)
         self.history: list[dict] = []
@@ -388,12 +388,15 @@ class _Fitter:
             with_offsets: bool, landmark_schedule: Callable[[int], float], label: str):
         o = self.options
         epsilon = o.charbonnier_epsilon
+        # drawn for the poses at the start of the run (a re-aligned scan gets new samples)
+        coverage = [CoverageSamples.from_scan(s.scan, s.pose, self.coverage_box)
+                    for s in self.states]
         for it in range(iterations):
             max_distance = _geometric(*o.max_distance, it, iterations)
             lm_weight = landmark_schedule(it)
             terms = []
             scan_targets = []
-            for state, samples in zip(self.states, self.coverage, strict=True):
+            for state, samples in zip(self.states, coverage, strict=True):
                 m = self.instance(identity, state.expression, offsets)
                 normals = vertex_normals(m, self.model.faces)
                 corr = find_correspondences(

@@ -28,6 +28,13 @@ import scipy.sparse as sp
 from facefit.errors import InvalidInputError
 
 
+def first_non_finite(array: np.ndarray) -> tuple[int, ...]:
+    """Index of the first NaN or inf entry of ``array`` (e.g. ``(vertex, coordinate, k)``
+    of an ``(N, 3, n)`` basis), for error messages."""
+    return tuple(int(i) for i in np.unravel_index(int(np.argmin(np.isfinite(array))),
+                                                  array.shape))
+
+
 @dataclasses.dataclass(frozen=True)
 class CoefficientPrior:
     """Prior knowledge about a coefficient vector of length ``n``.
@@ -35,10 +42,15 @@ class CoefficientPrior:
     Attributes
     ----------
     sigma : (n,) float64
-        Standard deviation of a zero-mean Gaussian prior per coefficient; ``inf`` where
-        there is none.
+        Standard deviation of a zero-mean Gaussian prior per coefficient, positive; ``inf``
+        where there is none.
     lower, upper : (n,) float64
-        Hard bounds per coefficient; ``-inf`` / ``inf`` where unbounded.
+        Hard bounds per coefficient, ``lower <= upper``; ``-inf`` / ``inf`` where unbounded.
+
+    Raises
+    ------
+    InvalidInputError
+        Unequal lengths, NaN, ``sigma <= 0`` or ``lower > upper``.
     """
 
     sigma: np.ndarray
@@ -65,6 +77,21 @@ class CoefficientPrior:
                 f"prior arrays must have equal lengths, got sigma {self.sigma.shape}, "
                 f"lower {self.lower.shape}, upper {self.upper.shape}"
             )
+        for name in ("sigma", "lower", "upper"):
+            values = getattr(self, name)
+            if np.isnan(values).any():
+                raise InvalidInputError(f"prior {name} contains NaN (coefficient "
+                                        f"{int(np.flatnonzero(np.isnan(values))[0])})")
+        bad = np.flatnonzero(self.sigma <= 0)
+        if bad.size:
+            raise InvalidInputError(f"prior sigma must be positive (inf: no Gaussian prior), "
+                                    f"got {self.sigma[bad[0]]:g} for coefficient {bad[0]}")
+        bad = np.flatnonzero((self.lower > self.upper) | (self.lower == np.inf)
+                             | (self.upper == -np.inf))
+        if bad.size:
+            k = bad[0]
+            raise InvalidInputError(f"prior bounds of coefficient {k} are empty: lower "
+                                    f"{self.lower[k]:g} > upper {self.upper[k]:g}")
 
     def __len__(self) -> int:
         return self.sigma.size

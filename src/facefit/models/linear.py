@@ -6,7 +6,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
-from facefit.models.base import FaceModel
+from facefit.models.base import FaceModel, first_non_finite
 
 
 class LinearFaceModel(FaceModel):
@@ -40,6 +40,9 @@ class LinearFaceModel(FaceModel):
                     f"{what} basis must have shape (N, 3, n) = ({len(mean)}, 3, n), "
                     f"got {basis.shape}"
                 )
+            if not np.isfinite(basis).all():
+                raise InvalidInputError(f"{what} basis contains NaN or inf (first at "
+                                        f"{first_non_finite(basis)})")
         kwargs.setdefault("identity_names",
                           [f"identity{i:03d}" for i in range(self.identity_basis.shape[2])])
         kwargs.setdefault("expression_names",

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
-from facefit.models.base import CoefficientPrior, FaceModel
+from facefit.models.base import CoefficientPrior, FaceModel, first_non_finite
 
 
 class MultilinearFaceModel(FaceModel):
@@ -52,6 +52,9 @@ class MultilinearFaceModel(FaceModel):
                 f"core must have shape (N, 3, n_id, n_ex) = ({len(mean)}, 3, n_id, n_ex), "
                 f"got {self.core.shape}"
             )
+        if not np.isfinite(self.core).all():
+            raise InvalidInputError(f"core contains NaN or inf (first at "
+                                    f"{first_non_finite(self.core)})")
         n_id, n_ex = self.core.shape[2:]
         kwargs.setdefault("identity_names", [f"identity{i:03d}" for i in range(n_id)])
         kwargs.setdefault("expression_names", [f"expression{i:03d}" for i in range(n_ex)])

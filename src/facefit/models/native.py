@@ -105,10 +105,15 @@ def is_native(path: str | PathLike) -> bool:
 def load_native(path: str | PathLike) -> FaceModel:
     """Read a model written by :func:`save_native`.
 
+    Every entry is checked against the layout in the module docstring (dtype kind, shape,
+    finite values, a JSON object for the metadata) before a model is built, and the
+    model's own checks (bases finite, σ > 0, lower ≤ upper, ids in range) follow.
+
     Raises
     ------
     FileFormatError
-        When the file is not a facefit model, is truncated, or holds inconsistent arrays.
+        When the file is not a facefit model, is truncated or corrupted, or holds missing,
+        mistyped or inconsistent arrays; the message names the file and the entry.
     """
     from facefit.models.formats._files import blamed_on, read_npz
     from facefit.models.linear import LinearFaceModel
@@ -116,38 +121,77 @@ def load_native(path: str | PathLike) -> FaceModel:
 
     path = Path(path)
     arrays = read_npz(path)
-    found = str(arrays.get("format", "nothing"))
+
+    def text(key: str, default: str | None = None) -> str:
+        if key not in arrays:
+            if default is not None:
+                return default
+            raise FileFormatError(path, f"missing entry {key!r}")
+        value = arrays[key]
+        if value.shape != () or value.dtype.kind != "U":
+            raise FileFormatError(path, f"entry {key!r}: expected a text scalar, found "
+                                        f"{value.dtype} of shape {value.shape}")
+        return str(value)
+
+    found = text("format", "nothing")
     if found != FORMAT_NAME:
         raise FileFormatError(path, f"expected a {FORMAT_NAME!r} archive, found format {found!r}")
-    version = int(arrays["format_version"])
+    version = arrays.get("format_version")
+    if version is None or version.shape != () or version.dtype.kind not in "iu":
+        raise FileFormatError(path, "entry 'format_version': expected an integer scalar")
+    version = int(version)
     if version > FORMAT_VERSION:
         raise FileFormatError(path, f"format version {version} is newer than this facefit "
                                     f"(reads up to {FORMAT_VERSION})")
-    kind = str(arrays.get("kind"))
+    kind = text("kind")
+    if kind not in ("linear", "multilinear"):
+        raise FileFormatError(path, f"expected kind 'linear' or 'multilinear', found {kind!r}")
 
-    def need(key: str) -> np.ndarray:
+    def need(key: str, kinds: str = "fiu", ndim: int | None = None) -> np.ndarray:
         if key not in arrays:
             raise FileFormatError(path, f"missing array {key!r} for a {kind} model")
-        return arrays[key]
+        value = arrays[key]
+        if value.dtype.kind not in kinds:
+            expected = {"iu": "integers", "U": "text"}.get(kinds, "numbers")
+            raise FileFormatError(path, f"entry {key!r}: expected {expected}, found "
+                                        f"{value.dtype}")
+        if ndim is not None and value.ndim != ndim:
+            raise FileFormatError(path, f"entry {key!r}: expected {ndim} dimension(s), found "
+                                        f"shape {value.shape}")
+        return value
 
-    def prior(what: str) -> CoefficientPrior:
-        return CoefficientPrior(need(f"{what}_sigma"), need(f"{what}_lower"),
-                                need(f"{what}_upper"))
+    def ids(prefix: str) -> dict[str, np.ndarray]:
+        out = {}
+        for key in arrays:
+            if key.startswith(prefix):
+                out[key.split("/", 1)[1]] = need(key, "iu", 1)
+        return out
 
-    common = dict(
-        identity_names=[str(s) for s in need("identity_names")],
-        expression_names=[str(s) for s in need("expression_names")],
-        identity_prior=prior("identity"),
-        expression_prior=prior("expression"),
-        landmarks={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("landmarks/")},
-        regions={k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("regions/")},
-        identity=need("identity"),
-        metadata=json.loads(str(need("metadata_json"))),
-    )
+    try:
+        metadata = json.loads(text("metadata_json"))
+    except ValueError as exc:
+        raise FileFormatError(path, f"entry 'metadata_json': expected JSON, found "
+                                    f"unreadable text ({exc})") from None
+    if not isinstance(metadata, dict):
+        raise FileFormatError(path, f"entry 'metadata_json': expected a JSON object, found "
+                                    f"{type(metadata).__name__}")
     with blamed_on(path):
+        common = dict(
+            identity_names=[str(s) for s in need("identity_names", "U", 1)],
+            expression_names=[str(s) for s in need("expression_names", "U", 1)],
+            identity_prior=CoefficientPrior(need("identity_sigma", ndim=1),
+                                            need("identity_lower", ndim=1),
+                                            need("identity_upper", ndim=1)),
+            expression_prior=CoefficientPrior(need("expression_sigma", ndim=1),
+                                              need("expression_lower", ndim=1),
+                                              need("expression_upper", ndim=1)),
+            landmarks=ids("landmarks/"),
+            regions=ids("regions/"),
+            identity=need("identity", ndim=1),
+            metadata=metadata,
+        )
+        mean, faces = need("mean", ndim=2), need("faces", "iu", 2)
         if kind == "linear":
-            return LinearFaceModel(need("mean"), need("faces"), need("identity_basis"),
-                                   need("expression_basis"), **common)
-        if kind == "multilinear":
-            return MultilinearFaceModel(need("mean"), need("faces"), need("core"), **common)
-    raise FileFormatError(path, f"expected kind 'linear' or 'multilinear', found {kind!r}")
+            return LinearFaceModel(mean, faces, need("identity_basis", ndim=3),
+                                   need("expression_basis", ndim=3), **common)
+        return MultilinearFaceModel(mean, faces, need("core", ndim=4), **common)

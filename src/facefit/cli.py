@@ -56,6 +56,9 @@ def handle_errors(func):
 
 
 Verbose = Annotated[bool, typer.Option("--verbose", "-v", help="Show debug messages.")]
+Overwrite = Annotated[bool, typer.Option(
+    "--overwrite", help="Also write into an existing folder (or over a file) that facefit did "
+                        "not create; only the files facefit writes are replaced.")]
 
 
 @app.command("models")
@@ -119,18 +122,22 @@ def animate_command(
         "--format", help="gltf, obj-seq or ply-seq (default: from the -o suffix).")] = None,
     embed: Annotated[bool, typer.Option(
         help="For .gltf: embed the buffer instead of writing OUT.bin.")] = False,
+    overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
     """Animate a model with expression curves: a glTF morph-target rig or a mesh sequence.
 
     glTF positions are in metres (glTF's unit); mesh sequences stay in millimetres.
     """
+    from facefit._atomic import check_output_folder
     from facefit.animation import (
         map_curves_to_model,
         read_curves,
         write_gltf,
         write_mesh_sequence,
     )
+    from facefit.animation.gltf import check_gltf_output
+    from facefit.animation.sequences import SIDECAR
     from facefit.errors import InvalidInputError
     from facefit.models import load_model
 
@@ -149,12 +156,16 @@ def animate_command(
                                 f"got {output}")
     if fmt != "gltf" and (suffix in (".glb", ".gltf") or output.is_file()):
         raise InvalidInputError(f"--format {fmt} writes a folder; {output} is a file name")
+    if fmt == "gltf":
+        check_gltf_output(output, embed_buffer=embed, overwrite=overwrite)
+    else:
+        check_output_folder(output, marker=SIDECAR, overwrite=overwrite)
     curves = read_curves(weights, fps=fps)
     face_model = load_model(model)
     mapped = map_curves_to_model(curves, face_model)
     if fmt == "gltf":
         result = write_gltf(face_model, mapped.weights, mapped.times, output,
-                            embed_buffer=embed)
+                            embed_buffer=embed, overwrite=overwrite)
         written = " + ".join(str(f) for f in result.files)
         say(f"wrote {written}: {result.n_vertices:,} vertices, "
             f"{len(result.target_names)} morph targets, {result.n_frames} keyframes "
@@ -162,7 +173,7 @@ def animate_command(
     else:
         kind = fmt.removesuffix("-seq")
         seq = write_mesh_sequence(face_model, mapped.weights, output, format=kind, fps=fps,
-                                  times=mapped.times)
+                                  times=mapped.times, overwrite=overwrite)
         say(f"wrote {output}: {len(seq.files)} {kind.upper()} frames + {seq.sidecar.name} "
             f"({face_model.n_vertices:,} vertices, mm)")
     used = len(curves.names) - len(mapped.unmapped)
@@ -208,13 +219,14 @@ def _landmark_list(landmarks: list[Path] | None, n_inputs: int, what: str = "sca
 
 
 def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path] | None,
-                        units: str, out_dir: Path, **options) -> Path:
+                        units: str, out_dir: Path, *, overwrite: bool = False,
+                        **options) -> Path:
     """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``)."""
     from facefit.fitting.outputs import check_output_folder, write_personalization
     from facefit.fitting.personalize import personalize
     from facefit.models import load_model
 
-    check_output_folder(out_dir, marker="report.json")
+    check_output_folder(out_dir, marker="report.json", overwrite=overwrite)
     model = load_model(model_name)
     console.print(f"model [bold]{escape(model.name)}[/]: {model.n_vertices:,} vertices, "
                   f"{model.n_identity} identity / {model.n_expression} expression components")
@@ -252,11 +264,13 @@ def personalize_command(
              ".txt/.npy/.pp).")] = None,
     units: Annotated[str, typer.Option(help="Scan units: auto, mm, cm or m.")] = "auto",
     subdivide: Annotated[int, typer.Option(help="Subdivision levels for pass 2.")] = 1,
+    overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
     """Personalise a model to scans of one person (the paper's two-pass fit)."""
     _setup_logging(verbose)
-    run_personalization(model, scans, landmarks, units, output, subdivide=subdivide)
+    run_personalization(model, scans, landmarks, units, output, overwrite=overwrite,
+                        subdivide=subdivide)
 
 
 @app.command("track")
@@ -271,6 +285,7 @@ def track_command(
     units: Annotated[str, typer.Option(help="Frame units: auto, mm, cm or m.")] = "auto",
     temporal_weight: Annotated[float, typer.Option(
         help="Temporal smoothness of the expression weights (0: off).")] = 0.0,
+    overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
     """Track expression and pose per frame with a fixed identity (e.g. a personalised model)."""
@@ -278,7 +293,7 @@ def track_command(
     from facefit.fitting.tracking import expand_frames, track, write_tracking
 
     _setup_logging(verbose)
-    check_output_folder(output, marker="coefficients.csv")
+    check_output_folder(output, marker="coefficients.csv", overwrite=overwrite)
     paths = expand_frames(frames)
     with _Progress() as progress:
         result = track(model, paths, landmarks=_landmark_list(landmarks, len(paths), "frame"),
@@ -330,6 +345,7 @@ def demo_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")],
     quick: Annotated[bool, typer.Option(
         "--quick", help="Fewer iterations (faster, slightly less accurate).")] = False,
+    overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
     """Personalise the default model to the bundled example scans and write the results.
@@ -340,7 +356,7 @@ def demo_command(
     folder, scans, landmarks = _example_scans()
     console.print(f"example scans: {escape(', '.join(s.name for s in scans))} "
                   f"(with 68 landmarks each) from {escape(str(folder))}", highlight=False)
-    run_personalization("default", scans, landmarks, "auto", output,
+    run_personalization("default", scans, landmarks, "auto", output, overwrite=overwrite,
                         **(DEMO_QUICK_OPTIONS if quick else {}))
     out.print(
         "\nWhat happened: pass 1 fitted one identity for the person and an expression and "

@@ -21,6 +21,8 @@ def test_sequence_round_trip(tmp_path, ict_sphere, fmt, atol):
     weights = rng.uniform(size=(4, ict_sphere.n_expression))
     result = write_mesh_sequence(ict_sphere, weights, tmp_path / "seq", format=fmt, fps=24)
     names = sorted(p.name for p in (tmp_path / "seq").iterdir())
+    assert names[0] == ".facefit-manifest.json"  # the files facefit wrote (see _atomic)
+    names = names[1:]
     assert names == [f"frame_{k:05d}.{fmt}" for k in range(4)] + ["sequence.json"]
     sidecar = json.loads((tmp_path / "seq" / "sequence.json").read_text())
     assert sidecar["fps"] == 24.0 and sidecar["units"] == "mm"

@@ -42,6 +42,17 @@ FACEFIT_POSE_NAMES: tuple[str, ...] = (
     "translation_x", "translation_y", "translation_z",
 )
 
+#: Largest accepted |weight|: far beyond any blendshape or PCA coefficient, and small
+#: enough that weight × offset stays finite in the float32 of glTF and PLY files.
+MAX_ABS_WEIGHT = 1e3
+#: Weights outside this range are accepted with a warning (blendshapes live in [0, 1]).
+USUAL_WEIGHT_RANGE = (-1.0, 2.0)
+#: Accepted frame rates (frames per second).
+FPS_RANGE = (1e-3, 1e6)
+#: Largest accepted |time| (s, about 116 days): keyframe times stay exact to a
+#: millisecond in glTF's float32.
+MAX_TIME_S = 1e7
+
 _TIMECODE = re.compile(r"^\s*(\d+):(\d{1,2}):(\d{1,2})[:;](\d+)(\.\d+)?\s*$")
 
 
@@ -110,10 +121,46 @@ class ExpressionCurves:
         return float(self.times[-1] - self.times[0]) if self.times.size else 0.0
 
 
+def check_fps(fps) -> float:
+    """``fps`` as a float; :class:`InvalidInputError` unless it is a number in
+    :data:`FPS_RANGE`."""
+    if isinstance(fps, bool) or not isinstance(fps, int | float | np.integer | np.floating) \
+            or not math.isfinite(fps) or not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+        raise InvalidInputError(f"fps must be a number from {FPS_RANGE[0]:g} to "
+                                f"{FPS_RANGE[1]:g} frames per second, got {fps!r}")
+    return float(fps)
+
+
+def check_weights(weights: np.ndarray, where: str = "") -> None:
+    """Raise :class:`InvalidInputError` unless every weight ``(T, n)`` is finite and within
+    ±:data:`MAX_ABS_WEIGHT`; log a warning for weights outside :data:`USUAL_WEIGHT_RANGE`.
+
+    ``where`` prefixes the messages (e.g. the file name).
+    """
+    weights = np.asarray(weights, dtype=np.float64)
+    prefix = f"{where}: " if where else ""
+    bad = ~np.isfinite(weights) | (np.abs(weights) > MAX_ABS_WEIGHT)
+    if bad.any():
+        t, j = (int(i) for i in np.argwhere(bad)[0])
+        kind = "NaN or inf" if not np.isfinite(weights[t, j]) else f"{weights[t, j]:g}"
+        raise InvalidInputError(f"{prefix}weights contain {kind} (frame {t}, curve {j}); "
+                                f"expected finite weights within ±{MAX_ABS_WEIGHT:g}")
+    lo, hi = USUAL_WEIGHT_RANGE
+    unusual = (weights < lo) | (weights > hi)
+    if unusual.any():
+        log.warning("%s%d weight(s) outside [%g, %g] (from %.4g to %.4g); blendshapes usually "
+                    "stay in [0, 1]", prefix, int(unusual.sum()), lo, hi,
+                    float(weights.min()), float(weights.max()))
+
+
 def check_times(times: np.ndarray) -> None:
-    """Raise :class:`InvalidInputError` unless ``times`` is finite and strictly increasing."""
+    """Raise :class:`InvalidInputError` unless ``times`` is finite, within
+    ±:data:`MAX_TIME_S` and strictly increasing."""
     if not np.all(np.isfinite(times)):
         raise InvalidInputError("times contain NaN or inf")
+    if times.size and np.abs(times).max() > MAX_TIME_S:
+        raise InvalidInputError(f"times must lie within ±{MAX_TIME_S:g} s, found "
+                                f"{np.abs(times).max():.6g} s (is the frame rate right?)")
     steps = np.diff(times)
     if np.any(steps <= 0):
         k = int(np.flatnonzero(steps <= 0)[0])
@@ -200,20 +247,36 @@ def read_curves(path: str | PathLike, *, fps: float = 30.0) -> ExpressionCurves:
     ------
     FileFormatError
         Unknown layout, missing columns, empty file, a cell that is not a finite number, a
-        malformed timecode or times that do not increase; the message names the file, row
-        and column.
+        weight beyond ±:data:`MAX_ABS_WEIGHT`, a malformed timecode or times that do not
+        increase or lie beyond :data:`MAX_TIME_S`; the message names the file, row and
+        column. Weights outside :data:`USUAL_WEIGHT_RANGE` are logged as a warning.
+    InvalidInputError
+        ``fps`` outside :data:`FPS_RANGE`.
     """
     path = Path(path)
-    if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
-        raise InvalidInputError(f"fps must be a positive number, got {fps!r}")
+    fps = check_fps(fps)
     header, rows, lines = _read_table(path)
-    if "Timecode" in header and "BlendShapeCount" in header:
-        return _live_link(path, header, rows, lines, float(fps))
-    if header[0].strip().lower() == "frame":
-        return _facefit(path, header, rows, lines, float(fps))
-    raise FileFormatError(
-        path, "expected a facefit coefficients.csv (first column 'frame') or a Live Link Face "
-              f"CSV (columns 'Timecode', 'BlendShapeCount'), found columns {_preview(header)}")
+    try:
+        if "Timecode" in header and "BlendShapeCount" in header:
+            curves = _live_link(path, header, rows, lines, fps)
+        elif header[0].strip().lower() == "frame":
+            curves = _facefit(path, header, rows, lines, fps)
+        else:
+            raise FileFormatError(
+                path, "expected a facefit coefficients.csv (first column 'frame') or a Live "
+                      "Link Face CSV (columns 'Timecode', 'BlendShapeCount'), found columns "
+                      f"{_preview(header)}")
+    except InvalidInputError as exc:  # e.g. times beyond MAX_TIME_S
+        raise FileFormatError(path, str(exc)) from None
+    weights = curves.weights
+    bad = ~np.isfinite(weights) | (np.abs(weights) > MAX_ABS_WEIGHT)
+    if bad.any():
+        r, c = (int(i) for i in np.argwhere(bad)[0])
+        raise FileFormatError(path, f"row {r + 1} (frame {curves.frames[r]!r}), column "
+                                    f"{curves.names[c]!r}: expected a weight within "
+                                    f"±{MAX_ABS_WEIGHT:g}, found {weights[r, c]:g}")
+    check_weights(weights, str(path))  # warns about unusual values
+    return curves
 
 
 def _read_table(path: Path) -> tuple[list[str], list[list[str]], list[int]]:

@@ -40,8 +40,8 @@ from pathlib import Path
 import numpy as np
 import pygltflib as gl
 
-from facefit._atomic import atomic_path
-from facefit.animation.curves import check_times
+from facefit._atomic import atomic_path, check_output_file
+from facefit.animation.curves import check_times, check_weights
 from facefit.errors import InvalidInputError
 from facefit.models.base import FaceModel
 
@@ -178,8 +178,7 @@ def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, iden
                                 f"{model.n_expression}), got {weights.shape}")
     if times.size == 0:
         raise InvalidInputError("an animation needs at least one frame")
-    if not np.all(np.isfinite(weights)):
-        raise InvalidInputError("weights contain NaN or inf")
+    check_weights(weights)
     check_times(times)
     if times[0] < 0:
         raise InvalidInputError(f"animation times must be >= 0 s, the first is {times[0]:.6g}")
@@ -253,7 +252,8 @@ def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, iden
 
 def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
                path: str | PathLike, *, identity=None, drop_zero_targets: bool = False,
-               embed_buffer: bool = False, name: str | None = None) -> GltfResult:
+               embed_buffer: bool = False, name: str | None = None,
+               overwrite: bool = False) -> GltfResult:
     """Write an animated morph-target glTF 2.0 file of ``model``.
 
     Parameters
@@ -278,6 +278,10 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
         For ``.gltf``: embed the buffer instead of writing a ``.bin``.
     name : str, optional, keyword-only
         Mesh and node name; defaults to the model's name.
+    overwrite : bool, keyword-only
+        Replace an existing ``path`` (or ``<stem>.bin``) that facefit did not write; without
+        it only an earlier facefit glTF (and the ``.bin`` its ``.gltf`` refers to) is
+        replaced. A folder is never replaced.
 
     Returns
     -------
@@ -293,6 +297,7 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
     suffix = path.suffix.lower()
     if suffix not in (".glb", ".gltf"):
         raise InvalidInputError(f"glTF output must end in .glb or .gltf, got {path.name!r}")
+    check_gltf_output(path, embed_buffer=embed_buffer, overwrite=overwrite)
     gltf, blob, info = build_gltf(model, weights, times, identity=identity,
                                   drop_zero_targets=drop_zero_targets, name=name)
     files = [path]
@@ -319,6 +324,45 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
              path, result.n_vertices, len(result.target_names), result.n_frames,
              result.duration, size / 1e6)
     return result
+
+
+def check_gltf_output(path: str | PathLike, *, embed_buffer: bool = False,
+                      overwrite: bool = False) -> None:
+    """Refuse, before any work, glTF output that would replace a file facefit did not write.
+
+    ``path`` may replace an earlier facefit glTF; a ``.gltf``'s ``<stem>.bin`` may replace
+    the buffer file that an earlier facefit ``.gltf`` at ``path`` refers to. Anything else
+    that exists needs ``overwrite``; a folder is never replaced.
+
+    Raises
+    ------
+    facefit._atomic.OutputError
+    """
+    path = Path(path)
+    if path.suffix.lower() not in (".glb", ".gltf"):
+        raise InvalidInputError(f"glTF output must end in .glb or .gltf, got {path.name!r}")
+    previous = _facefit_gltf_json(path)
+    check_output_file(path, overwrite=overwrite, ours=lambda p: previous is not None)
+    if path.suffix.lower() == ".gltf" and not embed_buffer:
+        bin_path = path.with_suffix(".bin")
+        uris = [b.get("uri") for b in (previous or {}).get("buffers", [])
+                if isinstance(b, dict)]
+        check_output_file(bin_path, overwrite=overwrite,
+                          ours=lambda p: urllib.parse.quote(p.name) in uris)
+
+
+def _facefit_gltf_json(path: Path) -> dict | None:
+    """The JSON of ``path`` when it is a glTF written by facefit, else ``None``."""
+    try:
+        if not path.is_file() or path.stat().st_size > 2**30:
+            return None
+        data = read_gltf_json(path)
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    if isinstance(data, dict) and isinstance(data.get("asset"), dict) \
+            and data["asset"].get("generator") == "facefit":
+        return data
+    return None
 
 
 def read_gltf_json(path: str | PathLike) -> dict:

@@ -15,14 +15,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
+import re
 from os import PathLike
 from pathlib import Path
 
 import numpy as np
 
-from facefit._atomic import atomic_path
-from facefit.animation.curves import check_times
+from facefit._atomic import atomic_path, check_output_folder
+from facefit.animation.curves import check_fps, check_times, check_weights
 from facefit.errors import InvalidInputError
 from facefit.models.base import FaceModel
 
@@ -83,7 +83,8 @@ def frame_instances(model: FaceModel, weights: np.ndarray, *, identity=None) -> 
 def write_mesh_sequence(model: FaceModel, weights: np.ndarray, out_dir: str | PathLike, *,
                         format: str = "obj", fps: float = 30.0,
                         times: np.ndarray | None = None, identity=None,
-                        units: str = "mm", prefix: str = "frame_") -> SequenceResult:
+                        units: str = "mm", prefix: str = "frame_",
+                        overwrite: bool = False) -> SequenceResult:
     """Write ``model.instance(identity, weights[t])`` for every frame ``t`` as a mesh file.
 
     Parameters
@@ -92,7 +93,9 @@ def write_mesh_sequence(model: FaceModel, weights: np.ndarray, out_dir: str | Pa
     weights : (T, n_ex) array_like
         Expression weights per frame in the model's order.
     out_dir : str or PathLike
-        The folder to create (replaced if it exists).
+        The folder to create. An earlier sequence folder is re-used: the files facefit
+        wrote there are replaced, anything else is kept (see :mod:`facefit._atomic`); any
+        other non-empty folder is refused unless ``overwrite``.
     format : {"obj", "ply"}, keyword-only
         Text OBJ or binary little-endian PLY.
     fps : float, keyword-only
@@ -104,7 +107,9 @@ def write_mesh_sequence(model: FaceModel, weights: np.ndarray, out_dir: str | Pa
     units : {"mm", "m"}, keyword-only
         Units of the written coordinates.
     prefix : str, keyword-only
-        File name prefix.
+        File name prefix (letters, digits, ``_``, ``-`` and ``.``).
+    overwrite : bool, keyword-only
+        Write into a non-empty folder facefit did not create (replacing only its own files).
 
     Returns
     -------
@@ -114,14 +119,17 @@ def write_mesh_sequence(model: FaceModel, weights: np.ndarray, out_dir: str | Pa
         raise InvalidInputError(f"format must be 'obj' or 'ply', got {format!r}")
     if units not in _UNITS:
         raise InvalidInputError(f"units must be one of {sorted(_UNITS)}, got {units!r}")
-    if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
-        raise InvalidInputError(f"fps must be a positive number, got {fps!r}")
+    fps = check_fps(fps)
+    if not isinstance(prefix, str) or not re.fullmatch(r"[A-Za-z0-9_.-]*", prefix) \
+            or prefix.startswith("."):
+        raise InvalidInputError(f"prefix must be letters, digits, '_', '-' or '.' (not "
+                                f"first), got {prefix!r}")
+    check_output_folder(out_dir, marker=SIDECAR, overwrite=overwrite)
     weights = np.asarray(weights, dtype=np.float64)
     if weights.ndim != 2 or weights.shape[1] != model.n_expression or len(weights) == 0:
         raise InvalidInputError(f"weights must have shape (T >= 1, {model.n_expression}), "
                                 f"got {weights.shape}")
-    if not np.all(np.isfinite(weights)):
-        raise InvalidInputError("weights contain NaN or inf")
+    check_weights(weights)
     n = len(weights)
     times = (np.arange(n) / fps if times is None
              else np.asarray(times, dtype=np.float64).reshape(-1))

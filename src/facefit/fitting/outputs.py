@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 
 from facefit._atomic import atomic_path
-from facefit.errors import FacefitError
+from facefit._atomic import check_output_folder as _check_output_folder
 from facefit.fitting.personalize import PersonalizationResult, ScanFit
 from facefit.fitting.report import ReportSection, error_heatmap, write_html_report
 from facefit.models.native import save_native
@@ -36,18 +36,15 @@ log = logging.getLogger(__name__)
 HEATMAP_MAX_MM = 2.0
 
 
-def check_output_folder(path: str | PathLike, *, marker: str) -> Path:
-    """Refuse to replace a non-empty folder that is not an earlier facefit output.
+def check_output_folder(path: str | PathLike, *, marker: str,
+                        overwrite: bool = False) -> Path:
+    """Refuse, before any work, an output folder facefit may not write (see
+    :func:`facefit._atomic.check_output_folder`: not ``.``, ``/`` or ``$HOME``, not a
+    non-empty folder facefit did not create unless ``overwrite``, and writable).
 
     ``marker`` is a file every facefit output folder of this kind has (``report.json``).
     """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise FacefitError(f"{path}: exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not (path / marker).exists():
-        raise FacefitError(f"{path}: folder is not empty and holds no facefit output "
-                           f"({marker}); choose another -o folder")
-    return path
+    return _check_output_folder(path, marker=marker, overwrite=overwrite)
 
 
 def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:

@@ -222,12 +222,15 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
                         units: str, out_dir: Path, *, overwrite: bool = False,
                         **options) -> Path:
     """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``)."""
+    from facefit._options import check_subdivision
     from facefit.fitting.outputs import check_output_folder, write_personalization
-    from facefit.fitting.personalize import personalize
+    from facefit.fitting.personalize import PersonalizeOptions, personalize
     from facefit.models import load_model
 
+    opts = PersonalizeOptions.from_kwargs(**options)  # bad values fail before any work
     check_output_folder(out_dir, marker="report.json", overwrite=overwrite)
     model = load_model(model_name)
+    check_subdivision(model, opts.subdivide)  # memory estimate before the fit
     console.print(f"model [bold]{escape(model.name)}[/]: {model.n_vertices:,} vertices, "
                   f"{model.n_identity} identity / {model.n_expression} expression components")
     with _Progress() as progress:
@@ -290,9 +293,10 @@ def track_command(
 ) -> None:
     """Track expression and pose per frame with a fixed identity (e.g. a personalised model)."""
     from facefit.fitting.outputs import check_output_folder
-    from facefit.fitting.tracking import expand_frames, track, write_tracking
+    from facefit.fitting.tracking import TrackOptions, expand_frames, track, write_tracking
 
     _setup_logging(verbose)
+    TrackOptions.from_kwargs(temporal_weight=temporal_weight)  # bad values fail first
     check_output_folder(output, marker="coefficients.csv", overwrite=overwrite)
     paths = expand_frames(frames)
     with _Progress() as progress:

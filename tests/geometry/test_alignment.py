@@ -43,7 +43,7 @@ def bumpy_half_head(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_read_landmarks_formats(tmp_path):
-    pts = np.arange(68 * 3, dtype=float).reshape(68, 3) / 7.0
+    pts = np.random.default_rng(0).normal(scale=40.0, size=(68, 3))  # spread like a face
     txt = tmp_path / "a.txt"
     np.savetxt(txt, pts)
     np.testing.assert_allclose(read_landmarks(txt), pts, atol=1e-12)

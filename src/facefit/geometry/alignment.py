@@ -57,6 +57,8 @@ IBUG_STABILITY_WEIGHTS = _ibug_stability_weights()
 
 
 # --------------------------------------------------------------------------- landmarks
+#: Largest landmark file read (bytes): 68 rows of text take about 3 kB.
+MAX_LANDMARK_FILE_BYTES = 10_000_000
 
 
 def read_landmarks(path: str | PathLike) -> np.ndarray:
@@ -77,11 +79,16 @@ def read_landmarks(path: str | PathLike) -> np.ndarray:
     Raises
     ------
     FileFormatError
-        Missing, empty or malformed file.
+        Missing, empty, oversized or malformed file; not 68 or 51 rows; fewer than 4
+        defined landmarks, or landmarks that coincide or lie on a line; entity declarations
+        in a ``.pp`` file. The message names the landmark file.
     """
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, "landmark file not found")
+    if p.stat().st_size > MAX_LANDMARK_FILE_BYTES:
+        raise FileFormatError(p, f"{p.stat().st_size:,} bytes is far too large for a landmark "
+                                 f"file (at most {MAX_LANDMARK_FILE_BYTES:,})")
     suffix = p.suffix.lower()
     if suffix == ".npy":
         try:
@@ -107,12 +114,27 @@ def read_landmarks(path: str | PathLike) -> np.ndarray:
         raise FileFormatError(p, "no landmarks in file")
     if np.isinf(arr).any():
         raise FileFormatError(p, "expected finite coordinates, found inf")
+    if len(arr) not in (68, 51):
+        raise FileFormatError(p, f"expected 68 (iBUG) or 51 (inner iBUG 18-68) landmarks, "
+                                 f"found {len(arr)} rows")
+    defined = arr[np.all(np.isfinite(arr), axis=1)]
+    if len(defined) < 4:
+        raise FileFormatError(p, f"only {len(defined)} of {len(arr)} landmarks are defined "
+                                 "(not NaN or inactive); need at least 4")
+    spread = np.linalg.svd(defined - defined.mean(0), compute_uv=False)
+    if spread[0] == 0 or spread[1] <= 1e-6 * spread[0]:
+        raise FileFormatError(p, "the landmarks coincide or lie on one line; expected points "
+                                 "spread over a face")
     return arr
 
 
 def _read_pp(path: Path) -> np.ndarray:
+    data = path.read_bytes()
+    if b"<!ENTITY" in data.upper():
+        raise FileFormatError(path, "XML entity declarations are not allowed in a .pp file "
+                                    "(MeshLab writes none)")
     try:
-        root = ET.parse(path).getroot()
+        root = ET.fromstring(data)
     except ET.ParseError as exc:
         raise FileFormatError(path, f"expected MeshLab .pp XML: {exc}") from exc
     points = root.findall(".//point")

@@ -9,6 +9,7 @@ unit is inferred or checked against the size of a human head.
 
 from __future__ import annotations
 
+import io
 import logging
 from dataclasses import dataclass, field
 from os import PathLike
@@ -40,6 +41,8 @@ PLAUSIBLE_EXTENT_MM = (60.0, 1200.0)
 #: Typical largest side of a head scan (mm); "auto" picks the unit closest to it (log scale).
 TYPICAL_EXTENT_MM = 220.0
 MAX_VERTICES = 50_000_000
+#: Largest |coordinate| in file units: 10 km in mm, far beyond any scan of a person.
+MAX_ABS_COORDINATE = 1e7
 #: A connected piece is kept when it has at least this fraction of the largest piece's area.
 KEEP_COMPONENT_FRACTION = 0.1
 #: ... or at least this fraction when it lies inside the largest piece's bounding box.
@@ -194,8 +197,14 @@ def _read_with_trimesh(path: Path, suffix: str
     """``(vertices, faces or None, point normals or None)``; normals only for PLY clouds."""
     import trimesh
 
+    source = _checked_source(path, suffix)
     try:
-        loaded = trimesh.load(path, process=False, force=None)
+        if source is None:
+            loaded = trimesh.load(path, process=False, force=None)
+        else:
+            loaded = trimesh.load(source, file_type=suffix[1:], process=False, force=None)
+    except FileFormatError:
+        raise
     except Exception as exc:  # trimesh raises many unrelated types on corrupt input
         raise FileFormatError(path, f"could not parse as {suffix[1:].upper()}: {exc}") from exc
     if isinstance(loaded, trimesh.Scene):
@@ -223,6 +232,90 @@ def _read_with_trimesh(path: Path, suffix: str
             normals = np.column_stack([np.asarray(raw[k], np.float64).ravel()
                                        for k in ("nx", "ny", "nz")])
     return vertices, faces, normals
+
+
+#: PLY property types and their sizes in bytes.
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+              "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+              "float": 4, "float32": 4, "double": 8, "float64": 8}
+_NON_ASCII = bytes(range(128)) + b"?" * 128
+
+
+def _checked_source(path: Path, suffix: str) -> io.BytesIO | None:
+    """Check what trimesh would trust, before it allocates: a PLY header's element counts
+    against the file size. Returns the bytes to parse instead of ``path`` when the file
+    is text with non-UTF-8 bytes (a cp1252 comment, say), which trimesh would hand to the
+    optional ``charset_normalizer``: such bytes can only be in comments and names, so
+    they become ``?``."""
+    if suffix == ".ply":
+        return _checked_ply(path)
+    if suffix not in (".obj", ".off", ".stl"):
+        return None
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FileFormatError(path, f"cannot be read ({exc.strerror or exc})") from None
+    if suffix == ".stl" and len(data) >= 84 and \
+            len(data) == 84 + 50 * int.from_bytes(data[80:84], "little"):
+        return None  # binary STL: its 80-byte header is never decoded
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError:
+        log.debug("%s: not UTF-8; reading its non-ASCII bytes as '?'", path)
+        return io.BytesIO(data.translate(_NON_ASCII))
+    return None
+
+
+def _checked_ply(path: Path) -> io.BytesIO | None:
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return None  # trimesh reports what is wrong
+    stop = head.find(b"\n", end)
+    header_len = len(head) if stop < 0 else stop + 1
+    lines = head[:header_len].translate(_NON_ASCII).decode("ascii").splitlines()
+    binary = any(ln.split()[:2] in (["format", "binary_little_endian"],
+                                    ["format", "binary_big_endian"]) for ln in lines)
+    body = size - header_len
+    need = 0
+    counts = {}
+    element = None
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"] and len(words) >= 3:
+            try:
+                count = int(words[2])
+            except ValueError:
+                raise FileFormatError(path, f"PLY header: element {words[1]!r} has count "
+                                            f"{words[2]!r}, not an integer") from None
+            if count < 0:
+                raise FileFormatError(path, f"PLY header: element {words[1]!r} has a "
+                                            f"negative count {count}")
+            element = words[1]
+            counts[element] = [count, 0]
+        elif words[:1] == ["property"] and element is not None and len(words) >= 3:
+            # smallest size of one property: its bytes (a list: its count's), or one
+            # digit and a separator in ASCII
+            kind = words[2] if words[1] == "list" else words[1]
+            counts[element][1] += _PLY_SIZES.get(kind, 1) if binary else 2
+    for name, (count, item) in counts.items():
+        if name == "vertex" and count > MAX_VERTICES:
+            raise FileFormatError(path, f"PLY header claims {count:,} vertices; expected at "
+                                        f"most {MAX_VERTICES:,}")
+        need += count * max(item, 1)
+    if need > body:
+        claims = ", ".join(f"{count:,} {name}" for name, (count, _) in counts.items())
+        raise FileFormatError(path, f"could not parse as PLY: the header claims {claims}, "
+                                    f"needing at least "
+                                    f"{need:,} bytes of data, but the file holds {body:,} "
+                                    "(truncated or damaged)")
+    if head[:header_len].isascii():
+        return None
+    log.debug("%s: non-ASCII bytes in the PLY header read as '?'", path)
+    data = path.read_bytes()
+    return io.BytesIO(data[:header_len].translate(_NON_ASCII) + data[header_len:])
 
 
 def _merge_duplicate_vertices(
@@ -280,6 +373,14 @@ def _build_scan(
         raise FileFormatError(
             where, f"expected finite coordinates, found NaN/inf in {int(bad.sum())} vertices "
             f"(first: {int(np.flatnonzero(bad)[0])})"
+        )
+    huge = np.abs(v).max(axis=1) > MAX_ABS_COORDINATE
+    if huge.any():
+        first = int(np.flatnonzero(huge)[0])
+        raise FileFormatError(
+            where, f"{int(huge.sum())} vertices lie implausibly far out (first: vertex "
+            f"{first} at {np.abs(v[first]).max():.3g}); expected coordinates within "
+            f"±{MAX_ABS_COORDINATE:g} in any unit (a damaged file?)"
         )
     f = np.zeros((0, 3), dtype=np.int64) if faces is None else np.asarray(faces)
     if f.size and (f.ndim != 2 or f.shape[1] != 3):

@@ -306,11 +306,20 @@ class FaceModel(ABC):
         unchanged; a new vertex belongs to a region when either edge end does, so the
         seam between two regions belongs to both (a mask such as ``eye_cavities`` keeps
         covering its border, and ``face`` keeps reaching it).
+
+        Raises
+        ------
+        InvalidInputError
+            ``levels`` not an integer in ``0..MAX_SUBDIVIDE`` (5), or a subdivided model
+            whose fit would need more memory than is available
+            (:func:`facefit._options.check_subdivision`).
         """
+        from facefit._options import check_subdivision
         from facefit.geometry.subdivision import midpoint_subdivision
 
         if int(levels) != levels or levels < 0:
             raise InvalidInputError(f"levels must be a non-negative integer, got {levels!r}")
+        check_subdivision(self, levels)  # refuses what would not fit in memory
         model = self
         for _ in range(int(levels)):
             operator, faces = midpoint_subdivision(model.faces, model.n_vertices)

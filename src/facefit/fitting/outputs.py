@@ -8,7 +8,10 @@
   meshes of both passes in **that scan's own frame and units**, to overlay on the scan;
 - ``report.json``: per scan, scan→fit and fit→scan distances (RMS/median/p95, mm) of both
   passes, poses, main expression weights, iterations and timings;
-- ``report.html``: the same with error heat maps (generic vs personalised) per scan.
+- ``report.html``: the same with an interactive 3D view of the fits over the scans, charts
+  of the expression weights and the convergence, and error heat maps (generic vs
+  personalised) per scan; ``plotly.min.js`` beside it draws the interactive parts
+  (see :mod:`facefit.fitting.report`).
 
 The folder is assembled under a temporary name and renamed at the end, so a failure
 leaves no half-written output.
@@ -27,13 +30,10 @@ import trimesh
 from facefit._atomic import atomic_path
 from facefit._atomic import check_output_folder as _check_output_folder
 from facefit.fitting.personalize import PersonalizationResult, ScanFit
-from facefit.fitting.report import ReportSection, error_heatmap, write_html_report
+from facefit.fitting.report import write_personalization_report
 from facefit.models.native import save_native
 
 log = logging.getLogger(__name__)
-
-#: Colour-scale maximum of the error heat maps (mm).
-HEATMAP_MAX_MM = 2.0
 
 
 def check_output_folder(path: str | PathLike, *, marker: str,
@@ -107,33 +107,6 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
     }
 
 
-def _html_sections(result: PersonalizationResult) -> tuple[list[dict], list[ReportSection]]:
-    summary, sections = [], []
-    for fit in result.fits:
-        g = fit.metrics["generic"]["fit_to_scan"]
-        p = fit.metrics["personalized"]["fit_to_scan"]
-        summary.append({"scan": fit.name, "generic RMS (mm)": g["rms"],
-                        "personalised RMS (mm)": p["rms"],
-                        "generic median (mm)": g["median"],
-                        "personalised median (mm)": p["median"],
-                        "personalised p95 (mm)": p["p95"]})
-        metrics = {f"{label} {direction.replace('_', ' ')}": values
-                   for label in ("generic", "personalized")
-                   for direction, values in fit.metrics[label].items()}
-        images = [
-            error_heatmap(fit.generic_vertices, result.identity_model.faces, fit.generic_errors,
-                          vmax_mm=HEATMAP_MAX_MM, title=f"{fit.name}: generic (pass 1)"),
-            error_heatmap(fit.personalized_vertices, result.model.faces,
-                          fit.personalized_errors, vmax_mm=HEATMAP_MAX_MM,
-                          title=f"{fit.name}: personalised (pass 2)"),
-        ]
-        top = ", ".join(f"{k} {v:.2f}" for k, v in
-                        _top_expressions(result.model.expression_names, fit.expression).items())
-        sections.append(ReportSection(title=fit.name, metrics=metrics, images=images,
-                                      notes=f"Main expression weights: {top or 'neutral'}."))
-    return summary, sections
-
-
 def write_personalization(result: PersonalizationResult, out_dir: str | PathLike) -> Path:
     """Write ``result`` as the output folder described in the module docstring.
 
@@ -157,12 +130,6 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
                        fit.to_scan_units(fit.personalized_vertices), result.model.faces)
         report = report_dict(result, stems)
         (tmp / "report.json").write_text(json.dumps(report, indent=1))
-        summary, sections = _html_sections(result)
-        write_html_report(
-            tmp / "report.html", title=f"facefit personalisation of {len(result.fits)} scan(s)",
-            summary=summary, sections=sections,
-            footer=("Distances are from each model vertex to the scan surface (mm), left out "
-                    "where the model is masked or the scan has a border or hole. Timings: "
-                    + ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items())))
+        write_personalization_report(result, tmp, stems=stems)
     log.info("wrote %s", out_dir)
     return out_dir

@@ -429,6 +429,7 @@ def write_tracking(result: TrackingResult, out_dir: str | PathLike) -> Path:
     """
     from facefit._atomic import atomic_path
     from facefit.fitting.outputs import check_output_folder, unique_stems, write_mesh
+    from facefit.fitting.report import write_tracking_report
 
     out_dir = check_output_folder(out_dir, marker="coefficients.csv")
     with atomic_path(out_dir) as tmp:
@@ -436,4 +437,5 @@ def write_tracking(result: TrackingResult, out_dir: str | PathLike) -> Path:
         write_coefficients_csv(result, tmp / "coefficients.csv")
         for fit, stem in zip(result.frames, unique_stems(result.frames), strict=True):
             write_mesh(tmp / "fits" / f"{stem}.ply", fit.vertices_in_scan_units(), result.faces)
+        write_tracking_report(result, tmp)  # report.json, report.html (+ plotly.min.js)
     return out_dir

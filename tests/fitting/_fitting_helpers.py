@@ -105,9 +105,9 @@ def subdivide(vertices: np.ndarray, faces: np.ndarray, levels: int = 1):
 
 
 POSES = [
-    Similarity.from_rotvec(1.08, [0.05, 0.35, -0.1], [120.0, -40.0, 300.0]),
-    Similarity.from_rotvec(0.95, [-0.2, -0.3, 0.15], [-200.0, 60.0, -150.0]),
-    Similarity.from_rotvec(1.02, [0.1, 0.0, 0.25], [30.0, 250.0, 80.0]),
+    Similarity.from_rotvec(1.0, [0.05, 0.35, -0.1], [120.0, -40.0, 300.0]),
+    Similarity.from_rotvec(1.0, [-0.2, -0.3, 0.15], [-200.0, 60.0, -150.0]),
+    Similarity.from_rotvec(1.0, [0.1, 0.0, 0.25], [30.0, 250.0, 80.0]),
 ]
 EXPRESSIONS = np.array([[0.0, 0.0, 0.0, 0.0], [0.7, 0.0, 0.3, 0.0], [0.0, 0.8, 0.0, 0.5]])
 

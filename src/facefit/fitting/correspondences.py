@@ -52,6 +52,10 @@ class Correspondences:
         vertices that are not candidates, which are not queried).
     use_plane : (N,) bool
         Which branch of the paper's minimum won.
+    normals : (N, 3)
+        Unit scan normals at the targets, model frame (0 for vertices not queried and at
+        degenerate triangles); for point clouds of unknown orientation, flipped to agree
+        with the model's normals.
     threshold : float
         The robust distance threshold used (model-frame mm).
     """
@@ -62,6 +66,7 @@ class Correspondences:
     distance: np.ndarray
     use_plane: np.ndarray
     threshold: float
+    normals: np.ndarray
 
     @property
     def n_accepted(self) -> int:
@@ -131,7 +136,10 @@ def find_correspondences(points: np.ndarray, normals: np.ndarray, pose: Similari
     scan_normals = scan_normals @ pose.rotation  # rotate into the model frame (Rᵀ n)
     cosine = np.einsum("ij,ij->i", normals[ids], scan_normals)
     if unsigned_normals:
+        scan_normals = scan_normals * np.where(cosine < 0, -1.0, 1.0)[:, None]
         cosine = np.abs(cosine)
+    target_normals = np.zeros((n, 3))
+    target_normals[ids] = scan_normals
     good = np.isfinite(distance[ids]) & (cosine >= np.cos(np.radians(max_angle_deg)))
     if reject_boundary:
         good &= ~on_boundary
@@ -142,7 +150,7 @@ def find_correspondences(points: np.ndarray, normals: np.ndarray, pose: Similari
         threshold = max(threshold, median_factor * float(np.median(distance[ok])))
     ok &= distance <= threshold
     return Correspondences(targets, scan_targets, ok.astype(np.float64), distance, use_plane,
-                           threshold)
+                           threshold, target_normals)
 
 
 #: Model regions scan points may pull on (the scan-to-model term): the face, and the mouth
@@ -251,12 +259,18 @@ class CoverageTargets:
         Summed ``w b_j`` per model vertex (0 where no sample pulls).
     targets : (N, 3)
         Weighted mean target per vertex, model frame (mm); 0 where ``weights`` is 0.
+    normals : (N, 3)
+        Weighted mean unit normal of the pulling samples per vertex, model frame: a pair's
+        residual ``q − p`` is along the surface normal (``p`` is the closest point), so the
+        fit can use the pull as a distance to the scan's plane instead of a point spring
+        that would hold the vertex's tangential position.
     n_accepted : int
         Accepted sample pairs.
     """
 
     weights: np.ndarray
     targets: np.ndarray
+    normals: np.ndarray
     n_accepted: int
 
 
@@ -287,8 +301,10 @@ def find_coverage_targets(index: ClosestPoints, pose: Similarity, samples: Cover
     points, faces = index.vertices, index.faces
     queries = pose.inverse().apply(samples.points)
     face, bary, closest, on_border, distance = index.locate(queries)
-    cosine = np.einsum("ij,ij->i", index.face_normals[face], samples.normals @ pose.rotation)
+    sample_normals = samples.normals @ pose.rotation
+    cosine = np.einsum("ij,ij->i", index.face_normals[face], sample_normals)
     if unsigned_normals:
+        sample_normals = sample_normals * np.where(cosine < 0, -1.0, 1.0)[:, None]
         cosine = np.abs(cosine)
     ok = ~on_border & (distance <= max_distance) & (cosine >= np.cos(np.radians(max_angle_deg)))
     n = len(points)
@@ -299,6 +315,11 @@ def find_coverage_targets(index: ClosestPoints, pose: Similarity, samples: Cover
     weights = np.bincount(tri.ravel(), w, minlength=n).astype(np.float64)
     targets = np.stack([np.bincount(tri.ravel(), w * pulled[:, c], minlength=n)
                         for c in range(3)], axis=1).astype(np.float64)
+    pulling = np.repeat(sample_normals[ok], 3, axis=0)
+    normals = np.stack([np.bincount(tri.ravel(), w * pulling[:, c], minlength=n)
+                        for c in range(3)], axis=1).astype(np.float64)
     has = weights > 0
     targets[has] /= weights[has, None]
-    return CoverageTargets(weights, targets, int(np.count_nonzero(ok)))
+    length = np.linalg.norm(normals, axis=1)
+    normals[length > 0] /= length[length > 0, None]
+    return CoverageTargets(weights, targets, normals, int(np.count_nonzero(ok)))

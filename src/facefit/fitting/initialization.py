@@ -28,9 +28,12 @@ def alignment_weights(model: FaceModel) -> np.ndarray:
     return weights if weights.any() else np.ones(model.n_vertices)
 
 
-def landmark_pose(model: FaceModel, landmarks: np.ndarray) -> Similarity:
-    """Model → scan similarity from scan landmarks ``(L, 3)`` (mm)."""
-    return align_from_landmarks(landmarks, model.instance(), model.landmarks["ibug68"]).inverse()
+def landmark_pose(model: FaceModel, landmarks: np.ndarray, *, with_scale: bool = True
+                  ) -> Similarity:
+    """Model → scan similarity from scan landmarks ``(L, 3)`` (mm); rigid without
+    ``with_scale`` (both in mm: the person's size is the identity's business)."""
+    return align_from_landmarks(landmarks, model.instance(), model.landmarks["ibug68"],
+                                with_scale=with_scale).inverse()
 
 
 #: Wider than align_automatically's defaults: twice the hypotheses from the global search,
@@ -40,11 +43,13 @@ def landmark_pose(model: FaceModel, landmarks: np.ndarray) -> Similarity:
 AUTOMATIC_SEARCH = {"n_hypotheses": 16, "keep_best": 4, "fine_trim": 0.8}
 
 
-def automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str
-                   ) -> Similarity:
-    """Model → scan similarity without landmarks (pass 1 then refines it)."""
+def automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str, *,
+                   with_scale: bool = True) -> Similarity:
+    """Model → scan similarity without landmarks (pass 1 then refines it); rigid without
+    ``with_scale``."""
+    bounds = {} if with_scale else {"scale_bounds": (1.0, 1.0)}
     result = align_automatically(scan, model.instance(), model.faces,
                                  model_weights=alignment_weights(model), index=index,
-                                 **AUTOMATIC_SEARCH)
+                                 **AUTOMATIC_SEARCH, **bounds)
     log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
     return result.transform.inverse()

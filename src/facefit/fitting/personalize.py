@@ -20,6 +20,7 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from os import PathLike
+from pathlib import Path
 
 import numpy as np
 
@@ -37,19 +38,21 @@ from facefit.fitting.correspondences import (
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
 from facefit.fitting.initialization import automatic_pose, landmark_pose
+from facefit.fitting.joint import JointPriors, ScanData, joint_step, normal_offset_step
 from facefit.fitting.metrics import (
     distance_summary,
     fit_to_scan_distances,
     scan_to_fit_distances,
 )
-from facefit.fitting.solver import (
-    CoefficientBounds,
-    Jacobians,
-    ScanTerms,
-    alternate_coefficients_and_offsets,
-    coefficient_hessian,
-    solve_coefficients,
+from facefit.fitting.priors import (
+    DEFAULT_FROZEN_EXPRESSIONS,
+    exclusive_pairs,
+    exclusive_pins,
+    expression_precision,
+    expression_sparsity,
+    frozen_mask,
 )
+from facefit.fitting.solver import CoefficientBounds, Jacobians
 from facefit.geometry.alignment import (
     landmark_rows,
     read_landmarks,
@@ -57,7 +60,7 @@ from facefit.geometry.alignment import (
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import Scan, load_scan, vertex_normals
 from facefit.geometry.subdivision import repeated_midpoint_subdivision
-from facefit.geometry.transforms import Similarity, umeyama
+from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
 log = logging.getLogger(__name__)
@@ -89,12 +92,6 @@ MAX_SIZE_RATIO = 6.0
 #: Margin (mm) around the model's covered region within which scan points are sampled for
 #: the scan-to-model term: room for the fit to grow where the model falls short.
 COVERAGE_MARGIN_MM = 15.0
-
-#: The dense Hessian in (θ, ψ) is the costliest piece of an outer iteration and changes
-#: little from one to the next; it is rebuilt on the first iteration of a pass and then
-#: every third (the steps always use the exact current gradient, see ``solve_coefficients``).
-HESSIAN_REFRESH = 3
-
 
 @dataclasses.dataclass(frozen=True)
 class PersonalizeOptions(KeywordOptions):
@@ -155,6 +152,11 @@ class PersonalizeOptions(KeywordOptions):
     median_factor: float = 3.0
     max_angle_deg: float = 60.0
     exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
+    expression_sparsity: float = 1.0
+    frozen_expressions: tuple[str, ...] = DEFAULT_FROZEN_EXPRESSIONS
+    fit_scale: bool = False
+    pass2_identity: bool = True
+    robust_scale: tuple[float, float] | None = (3.0, 0.5)
 
 
 
@@ -248,6 +250,7 @@ class _ScanState:
     landmark_ids: np.ndarray | None     # (L,) model vertex ids
     expression: np.ndarray
     scale_bounds: tuple[float, float] = (0.0, np.inf)
+    neutral: bool = False               # a designated neutral: ψ = 0
     last: Correspondences | None = None
 
 
@@ -265,6 +268,29 @@ def _scan_landmarks(scan: Scan, landmarks) -> np.ndarray:
     if isinstance(landmarks, (str, PathLike)):
         return read_landmarks(landmarks) * scan.to_mm
     return np.asarray(landmarks, dtype=np.float64) * scan.to_mm
+
+
+def _neutral_index(neutral, scans: list[Scan], names: list[str]) -> int | None:
+    """The index of the designated neutral scan (see :func:`personalize`), or ``None``."""
+    if neutral is None:
+        return None
+    if isinstance(neutral, (int, np.integer)) and not isinstance(neutral, bool):
+        if not 0 <= neutral < len(scans):
+            raise InvalidInputError(f"neutral scan index {neutral} is out of range for "
+                                    f"{len(scans)} scans")
+        return int(neutral)
+    if neutral == "auto":
+        matches = [k for k, n in enumerate(names) if "neutral" in n.lower()]
+        return matches[0] if len(matches) == 1 else None
+    wanted = Path(neutral)
+    for k, scan in enumerate(scans):
+        if scan.path is not None and Path(scan.path).resolve() == wanted.resolve():
+            return k
+    matches = [k for k, n in enumerate(names) if n in (str(neutral), wanted.stem)]
+    if len(matches) == 1:
+        return matches[0]
+    raise InvalidInputError(f"--neutral {neutral}: not one of the given scans "
+                            f"({', '.join(names)})")
 
 
 def _landmark_pairs(model: FaceModel, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -292,6 +318,31 @@ def _merge_targets(weights: np.ndarray, targets: np.ndarray, extra_weights: np.n
     return total, merged
 
 
+def _merge_planes(weights: np.ndarray, normals: np.ndarray, points: np.ndarray,
+                  extra_weights: np.ndarray, extra_normals: np.ndarray,
+                  extra_points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fold a second set of per-vertex plane pairs in, keeping one plane row per vertex.
+
+    A vertex that has a plane already keeps its normal ``n``: the extra pair becomes
+    ``w_b (nᵀ m − nᵀ b)²`` (its pull measured along the same normal), and the two rows are
+    one, ``(w_a + w_b)(nᵀ m − e)²`` with ``e`` the weighted mean offset, plus a constant.
+    A vertex without one takes the extra pair's normal.
+    """
+    has = weights > 0
+    normals = np.where(has[:, None], normals, extra_normals)
+    total = weights + extra_weights
+    offset = np.einsum("ij,ij->i", normals, points)
+    extra_offset = np.einsum("ij,ij->i", normals, extra_points)
+    both = total > 0
+    merged = offset.copy()
+    merged[both] = (weights[both] * offset[both] + extra_weights[both] * extra_offset[both]
+                    ) / total[both]
+    # a point on each plane: move the old one along the normal to the merged offset
+    points = points + (merged - offset)[:, None] * normals
+    points = np.where(has[:, None], points, extra_points)
+    return total, normals, points
+
+
 def _landmark_targets(state: _ScanState, n: int, weight: float):
     """Landmark pairs as per-vertex ``(weights (n,), model-frame targets (n, 3))``."""
     weights = np.zeros(n)
@@ -302,14 +353,21 @@ def _landmark_targets(state: _ScanState, n: int, weight: float):
     return weights, targets
 
 
-def _bounds(model: FaceModel, options: PersonalizeOptions) -> CoefficientBounds:
+def _bounds(model: FaceModel, options: PersonalizeOptions, *, resolution: float = 1.0
+            ) -> CoefficientBounds:
+    """Coefficient priors and bounds; ``resolution`` (fitted / source vertex count) scales
+    the priors with the data term, which sums over vertices, so a subdivided pass weighs
+    data against priors as the coarse one does."""
     id_prior, ex_prior = model.identity_prior, model.expression_prior
     id_precision = np.where(np.isfinite(id_prior.sigma),
                             options.identity_prior_weight / id_prior.sigma**2, 0.0)
-    ex_precision = options.expression_prior_weight * (
-        1.0 + np.where(np.isfinite(ex_prior.sigma), 1.0 / ex_prior.sigma**2, 0.0)) * 1e-2
-    return CoefficientBounds(id_precision + 1e-9, ex_precision, id_prior.lower, id_prior.upper,
-                             ex_prior.lower, ex_prior.upper)
+    ex_precision = expression_precision(model, options.expression_prior_weight)
+    upper = ex_prior.upper.copy()
+    lower = ex_prior.lower.copy()
+    frozen = frozen_mask(model.expression_names, options.frozen_expressions)
+    lower[frozen] = upper[frozen] = 0.0
+    return CoefficientBounds(resolution * (id_precision + 1e-9), resolution * ex_precision,
+                             id_prior.lower, id_prior.upper, lower, upper)
 
 
 def _geometric(start: float, stop: float, step: int, steps: int) -> float:
@@ -345,7 +403,15 @@ class _Fitter:
         self.coverage_box = (covered.min(axis=0) - COVERAGE_MARGIN_MM,
                              covered.max(axis=0) + COVERAGE_MARGIN_MM)
         self.coverage_index = ClosestPoints(model.mean, self.coverage_faces)
-        self.bounds = _bounds(model, options)
+        # pivot of the pose steps: the centre of the model's data region
+        self.pivot = model.mean[self.candidates].mean(axis=0)
+        resolution = model.n_vertices / self.source.n_vertices
+        self.bounds = _bounds(self.source, options, resolution=resolution)
+        self.sparsity = resolution * expression_sparsity(self.source,
+                                                         options.expression_sparsity)
+        self.pairs = exclusive_pairs(self.source.expression_names)
+        self.directions: np.ndarray | None = None
+        self.fixed_identity = False
         self.history: list[dict] = []
         self._constant_jacobians: Jacobians | None = None
 
@@ -359,24 +425,34 @@ class _Fitter:
             self._constant_jacobians = result
         return result
 
-    def _step_bounds(self, it: int, identity: np.ndarray, expressions: np.ndarray
-                     ) -> CoefficientBounds:
-        """Bounds of one step; for a multilinear model, alternately pin ``ψ`` and ``θ``.
+    def _priors(self, it: int, identity: np.ndarray, expressions: np.ndarray) -> JointPriors:
+        """Priors of one step: pinned neutral scans, exclusive pairs, multilinear blocks.
 
-        A multilinear instance is bilinear in ``(θ, ψ)``: a joint Gauss–Newton step
-        overshoots, but with one block fixed the instance is exactly linear in the other,
-        so each half-step is an exact minimisation and the energy cannot increase.
+        A designated neutral keeps ``ψ = 0``. Of an exclusive pair active on both sides, the
+        weaker unit is pinned to 0 (:func:`exclusive_pins`). A multilinear instance is
+        bilinear in ``(θ, ψ)``: a joint Gauss–Newton step overshoots, but with one block
+        fixed the instance is exactly linear in the other, so each half-step is an exact
+        minimisation; steps alternate between pinning ``ψ`` and ``θ``.
         """
-        if self.model.kind == "linear":
-            return self.bounds
         n_id = len(identity)
         stacked = np.concatenate([identity, expressions.ravel()])
-        pin = np.zeros(stacked.size, dtype=bool)
-        if it % 2 == 0:
-            pin[n_id:] = True   # identity step: expressions pinned
-        else:
-            pin[:n_id] = True   # expression step: identity pinned
-        return dataclasses.replace(self.bounds, pinned=np.where(pin, stacked, np.nan))
+        pinned = np.full(stacked.size, np.nan)
+        pins = exclusive_pins(expressions, self.pairs)
+        for k, state in enumerate(self.states):
+            if state.neutral:
+                pins[k] = True
+        pinned[n_id:] = np.where(pins.ravel(), 0.0, np.nan)
+        if self.fixed_identity:
+            pinned[:n_id] = identity
+        if self.model.kind != "linear":
+            if it % 2 == 0:
+                pinned[n_id:] = stacked[n_id:]   # identity step: expressions pinned
+            else:
+                pinned[:n_id] = stacked[:n_id]   # expression step: identity pinned
+        bounds = dataclasses.replace(self.bounds, pinned=pinned)
+        scale_bounds = [s.scale_bounds for s in self.states]
+        return JointPriors(bounds, self.sparsity, with_scale=self.options.fit_scale,
+                           scale_bounds=scale_bounds)
 
     def instance(self, identity, expression, offsets):
         m = self.source.instance(identity, expression)
@@ -384,72 +460,92 @@ class _Fitter:
             m = self.lift @ m
         return m if offsets is None else m + offsets
 
-    def run(self, identity: np.ndarray, offsets: np.ndarray | None, *, iterations: int,
-            with_offsets: bool, landmark_schedule: Callable[[int], float], label: str):
+    def scan_data(self, state: _ScanState, samples: CoverageSamples, identity: np.ndarray,
+                  offsets: np.ndarray | None, *, max_distance: float,
+                  landmark_weight: float, robust_scale: float | None = None) -> ScanData:
+        """Correspondences of one scan at the current point, as the joint step's data."""
         o = self.options
-        epsilon = o.charbonnier_epsilon
+        m = self.instance(identity, state.expression, offsets)
+        normals = vertex_normals(m, self.model.faces)
+        corr = find_correspondences(
+            m, normals, state.pose, state.index, candidates=self.candidates,
+            max_distance=max_distance, median_factor=o.median_factor,
+            max_angle_deg=o.max_angle_deg, unsigned_normals=state.scan.is_point_cloud)
+        state.last = corr
+        if corr.n_accepted < 0.02 * self.candidates.sum() + 10:
+            raise FittingError(
+                f"{state.scan.path or state.name}: only {corr.n_accepted} model vertices "
+                f"found the scan within {corr.threshold:.1f} mm; the scan does not look like "
+                f"a face that overlaps the model (check its units and pose)")
+        # the paper's plane branch is a distance to the scan surface: a point-to-plane row
+        plane = corr.use_plane & np.any(corr.normals != 0, axis=1)
+        robust = 1.0
+        if robust_scale is not None:
+            # Cauchy IRLS weights: detail the model cannot express (a person's bumps and
+            # dents, hair, noise) must not bend the coefficients; U* takes it in pass 2
+            robust = 1.0 / (1.0 + (np.where(np.isfinite(corr.distance), corr.distance, 0.0)
+                                   / robust_scale) ** 2)
+        plane_weights = np.where(plane, corr.weights * robust, 0.0)
+        plane_normals = np.where(plane[:, None], corr.normals, 0.0)
+        plane_points = corr.targets
+        if o.coverage_weight > 0:
+            cover = find_coverage_targets(
+                self.coverage_index.moved(m), state.pose, samples,
+                weight=o.coverage_weight * samples.area / self.vertex_area,
+                max_distance=corr.threshold, max_angle_deg=o.max_angle_deg,
+                unsigned_normals=state.scan.is_point_cloud)
+            plane_weights, plane_normals, plane_points = _merge_planes(
+                plane_weights, plane_normals, plane_points, cover.weights, cover.normals,
+                cover.targets)
+        point_weights = np.where(plane, 0.0, corr.weights)
+        point_weights, point_targets = _merge_targets(
+            point_weights, corr.targets, *_landmark_targets(state, len(m), landmark_weight))
+        return ScanData(
+            instance=m, jacobians=self.jacobians(identity, state.expression),
+            point_weights=o.data_weight * point_weights, point_targets=point_targets,
+            plane_weights=o.data_weight * plane_weights, plane_normals=plane_normals,
+            plane_points=plane_points, centre=self.pivot)
+
+    def run(self, identity: np.ndarray, offsets: np.ndarray | None, *, iterations: int,
+            landmark_schedule: Callable[[int], float], label: str):
+        """Outer iterations; with ``offsets`` (``(N,)`` along :attr:`directions`) also ``U*``.
+
+        Returns ``(identity, offsets)``.
+        """
+        o = self.options
         # drawn for the poses at the start of the run (a re-aligned scan gets new samples)
         coverage = [CoverageSamples.from_scan(s.scan, s.pose, self.coverage_box)
                     for s in self.states]
         for it in range(iterations):
             max_distance = _geometric(*o.max_distance, it, iterations)
             lm_weight = landmark_schedule(it)
-            terms = []
-            scan_targets = []
-            for state, samples in zip(self.states, coverage, strict=True):
-                m = self.instance(identity, state.expression, offsets)
-                normals = vertex_normals(m, self.model.faces)
-                corr = find_correspondences(
-                    m, normals, state.pose, state.index, candidates=self.candidates,
-                    max_distance=max_distance, median_factor=o.median_factor,
-                    max_angle_deg=o.max_angle_deg, unsigned_normals=state.scan.is_point_cloud)
-                state.last = corr
-                if corr.n_accepted < 0.02 * self.candidates.sum() + 10:
-                    raise FittingError(
-                        f"{state.name}: only {corr.n_accepted} model vertices found the scan "
-                        f"within {corr.threshold:.1f} mm; the scan does not look like a face "
-                        f"that overlaps the model (check its units and pose)")
-                weights, targets = corr.weights, corr.targets
-                if o.coverage_weight > 0:
-                    cover = find_coverage_targets(
-                        self.coverage_index.moved(m), state.pose, samples,
-                        weight=o.coverage_weight * samples.area / self.vertex_area,
-                        max_distance=corr.threshold, max_angle_deg=o.max_angle_deg,
-                        unsigned_normals=state.scan.is_point_cloud)
-                    weights, targets = _merge_targets(weights, targets, cover.weights,
-                                                      cover.targets)
-                weights, targets = _merge_targets(
-                    weights, targets, *_landmark_targets(state, len(m), lm_weight))
-                s_targets = state.pose.apply(targets)
-                scan_targets.append((weights, s_targets))
-                residual = self.operator @ (m - self.model.mean)
-                jac = self.jacobians(identity, state.expression)
-                base = m - (offsets if offsets is not None else 0.0)
-                offset = base - jac.apply(identity, state.expression)
-                terms.append(ScanTerms(
-                    offset=offset, jacobians=jac, targets=targets, weights=o.data_weight * weights,
-                    regularizer_weights=0.5 * o.regularizer_weight
-                    * charbonnier_weights(residual, epsilon)))
+            robust = None if offsets is not None or o.robust_scale is None else _geometric(
+                *o.robust_scale, it, iterations)
+            data = [self.scan_data(state, samples, identity, self._offsets(offsets),
+                                   max_distance=max_distance, landmark_weight=lm_weight,
+                                   robust_scale=robust)
+                    for state, samples in zip(self.states, coverage, strict=True)]
+            if offsets is not None:
+                # U* first, on the same correspondences; the joint step then sees it
+                # IRLS weights of Φ(L U*), once per scan as in the paper's Σ_k
+                detail = self.operator @ self._offsets(offsets)
+                omega = len(data) * 0.5 * o.regularizer_weight * charbonnier_weights(
+                    detail, o.charbonnier_epsilon)
+                new = normal_offset_step(data, self.operator, self.directions, offsets,
+                                         regularizer_weights=omega,
+                                         offset_weight=o.offset_weight)
+                change = (new - offsets)[:, None] * self.directions
+                for d in data:
+                    d.instance = d.instance + change
+                offsets = new
             current = np.stack([s.expression for s in self.states])
-            bounds = self._step_bounds(it, identity, current)
-            if it % HESSIAN_REFRESH == 0 or self.model.kind != "linear":
-                hessian = coefficient_hessian(terms, self.operator, bounds)
-            if with_offsets:
-                identity, expressions, offsets = alternate_coefficients_and_offsets(
-                    terms, self.operator, self.model.mean, bounds, offsets,
-                    offset_weight=o.offset_weight, hessian=hessian, identity=identity,
-                    expressions=current)
-            else:
-                identity, expressions = solve_coefficients(
-                    terms, self.operator, self.model.mean, bounds, offsets=offsets,
-                    hessian=hessian, identity=identity, expressions=current)
-            for state, psi, (weights, s_targets) in zip(self.states, expressions, scan_targets,
-                                                        strict=True):
+            priors = self._priors(it, identity, current)
+            step = joint_step(data, priors, identity, current, [s.pose for s in self.states])
+            identity = step.identity
+            for state, psi, motion in zip(self.states, step.expressions, step.motions,
+                                          strict=True):
                 state.expression = psi
-                m = self.instance(identity, psi, offsets)
-                ok = weights > 0
-                state.pose = umeyama(m[ok], s_targets[ok], weights[ok],
-                                     scale_bounds=state.scale_bounds)
+                state.pose = state.pose.compose(motion)
             record = {
                 "pass": label, "iteration": it + 1, "threshold_mm": max_distance,
                 "median_distance_mm": [float(np.median(s.last.distance[s.last.weights > 0]))
@@ -463,9 +559,13 @@ class _Fitter:
                 self.progress(label, it + 1, iterations)
         return identity, offsets
 
+    def _offsets(self, offsets: np.ndarray | None) -> np.ndarray | None:
+        """``U*`` ``(N, 3)`` from the scalar offsets along :attr:`directions`."""
+        return None if offsets is None else offsets[:, None] * self.directions
+
 
 def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np.ndarray,
-                        candidates: np.ndarray) -> bool:
+                        candidates: np.ndarray, with_scale: bool) -> bool:
     """Re-align, with the person's fitted head, scans that fit far worse than the others.
 
     One person's scans should all fit about equally well after pass 1; a scan whose median
@@ -485,7 +585,8 @@ def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np
     for state, median in zip(states, medians, strict=True):
         if state.landmarks is not None or median <= STRAGGLER_FACTOR * typical:
             continue
-        pose = automatic_pose(person, state.scan, state.index, state.name)
+        pose = automatic_pose(person, state.scan, state.index, state.name,
+                              with_scale=with_scale)
         m = person.instance()
         corr = find_correspondences(m, vertex_normals(m, model.faces), pose, state.index,
                                     candidates=candidates,
@@ -530,6 +631,7 @@ def _check_overlap(model: FaceModel, fitter: _Fitter) -> None:
 @single_threaded_blas
 def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | PathLike],
                 landmarks: Sequence | None = None, *, units: str = "auto",
+                neutral: int | str | PathLike | None = "auto",
                 progress: ProgressCallback | None = None, **options) -> PersonalizationResult:
     """Personalise ``model`` to K scans of one person (two-pass fit).
 
@@ -545,6 +647,12 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         landmarks are aligned automatically.
     units : {"auto", "mm", "cm", "m"}
         Units of scan files given as paths.
+    neutral : "auto", int, str, path or None
+        The scan that shows the person's neutral face, whose expression weights are then
+        held at 0 (capture protocols always include one, and it anchors what "no
+        expression" means for every other scan): its index, its file (or name), ``"auto"``
+        for the scan whose name contains "neutral" (none when no name does, or when several
+        do), or ``None``.
     progress : callable, optional
         ``progress(stage, done, total)`` after every outer iteration.
     **options
@@ -580,14 +688,17 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         if landmarks is not None and landmarks[k] is not None:
             points = _scan_landmarks(scan, landmarks[k])
             lm_points[k], lm_ids[k] = _landmark_pairs(model, points)
-            poses[k] = landmark_pose(model, points)
+            poses[k] = landmark_pose(model, points, with_scale=opts.fit_scale)
         else:
-            poses[k] = automatic_pose(model, scan, indices[k], names[k])
+            poses[k] = automatic_pose(model, scan, indices[k], names[k],
+                                      with_scale=opts.fit_scale)
+    neutral_index = _neutral_index(neutral, loaded, names)
     # the fit may correct the initial scale, not shrink the model onto a patch of the scan
     states = [_ScanState(names[k], loaded[k], indices[k], poses[k], lm_points[k], lm_ids[k],
                          model.expression_vector(),
                          scale_bounds=(poses[k].scale / SCALE_FREEDOM,
-                                       poses[k].scale * SCALE_FREEDOM))
+                                       poses[k].scale * SCALE_FREEDOM),
+                         neutral=k == neutral_index)
               for k in range(len(loaded))]
     timings["align"] = time.perf_counter() - t0
 
@@ -599,10 +710,10 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     def landmark_schedule(it: int) -> float:
         return opts.landmark_weight * max(0.0, 1.0 - it / max(n1 - 1, 1))
 
-    identity, _ = fitter.run(model.identity_vector(), None, iterations=n1, with_offsets=False,
+    identity, _ = fitter.run(model.identity_vector(), None, iterations=n1,
                              landmark_schedule=landmark_schedule, label="pass 1")
-    if _realign_stragglers(model, states, identity, fitter.candidates):
-        identity, _ = fitter.run(identity, None, iterations=n1, with_offsets=False,
+    if _realign_stragglers(model, states, identity, fitter.candidates, opts.fit_scale):
+        identity, _ = fitter.run(identity, None, iterations=n1,
                                  landmark_schedule=lambda it: 0.0, label="pass 1 (realigned)")
     _check_overlap(model, fitter)
     identity_1 = identity.copy()
@@ -614,9 +725,14 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     t0 = time.perf_counter()
     fitter2 = _Fitter(model, states, opts, progress, subdivide=opts.subdivide)
     fine = fitter2.model
-    identity, offsets = fitter2.run(identity, np.zeros_like(fine.mean),
-                                    iterations=opts.pass2_iterations, with_offsets=True,
-                                    landmark_schedule=lambda it: 0.0, label="pass 2")
+    fitter2.fixed_identity = not opts.pass2_identity
+    # U* along the normals of the person's fitted neutral (see normal_offset_step)
+    fitter2.directions = vertex_normals(fitter2.instance(identity, model.expression_vector(),
+                                                         None), fine.faces)
+    identity, normal_offsets = fitter2.run(identity, np.zeros(fine.n_vertices),
+                                           iterations=opts.pass2_iterations,
+                                           landmark_schedule=lambda it: 0.0, label="pass 2")
+    offsets = fitter2._offsets(normal_offsets)
     timings["pass2"] = time.perf_counter() - t0
 
     personalized = fine.with_mean(fine.mean + offsets, identity=identity, metadata={

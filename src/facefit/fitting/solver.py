@@ -126,6 +126,20 @@ class Jacobians:
         return (a.T @ weighted.reshape(3 * n, -1)).astype(np.float64)
 
     @functools.cached_property
+    def basis(self) -> np.ndarray:
+        """``[J_θ | J_ψ]`` ``(n, 3, n_id + n_ex)`` on the Jacobians' mesh."""
+        return np.concatenate([self.identity, self.expression], axis=2)
+
+    @functools.cached_property
+    def fitted_coordinates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """float32 ``[J_θ | J_ψ]`` rows of each coordinate, ``(N, n_id + n_ex)`` each, on
+        the fitted mesh (lifted), for per-vertex rows such as point-to-plane residuals."""
+        rows = [np.ascontiguousarray(self.basis[:, c, :], dtype=np.float32) for c in range(3)]
+        if self.lift is not None:
+            rows = [np.asarray(self.lift @ r, dtype=np.float32) for r in rows]
+        return tuple(rows)
+
+    @functools.cached_property
     def basis_gram(self) -> np.ndarray:
         """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)`` of ``B = [J_θ | J_ψ]`` on the fitted mesh."""
         identity_metric = self.coarse(sp.identity(self.n_vertices, format="csr"))
@@ -450,7 +464,7 @@ def solve_coefficients(terms: list[ScanTerms], operator: sp.csr_matrix, mean: np
     return _split(current + step, n_id, n_ex, n_scans)
 
 
-def _factor(matrix: sp.spmatrix):
+def factor_spd(matrix: sp.spmatrix):
     """Sparse Cholesky solve function of an SPD matrix (cholespy, i.e. CHOLMOD)."""
     import cholespy
 
@@ -474,7 +488,7 @@ def offset_system(terms: list[ScanTerms], operator: sp.csr_matrix, offset_weight
     weights = sum(t.weights for t in terms) + offset_weight
     regularizer = sum(t.regularizer_weights for t in terms)
     block = (operator.T @ sp.diags(regularizer) @ operator + sp.diags(weights)).tocsr()
-    return block, _factor(block)
+    return block, factor_spd(block)
 
 
 def _offset_rhs(terms, operator, mean, identity, expressions):

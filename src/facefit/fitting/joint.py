@@ -1,0 +1,382 @@
+"""The joint Gauss–Newton step over coefficients and scan poses, point-to-plane.
+
+One outer iteration of personalisation (and of pass 2's coefficient half-step) fixes the
+correspondences of every scan ``k`` and linearises both the model and the rigid motion of
+the model relative to the scan around the current point:
+
+    m_k(Δ) ≈ m_k + J_θ Δθ + J_ψ Δψ_k + J_p,k δ_k
+
+with ``J_p,k`` the Jacobian of a small rigid motion (rotation ``ω`` and translation ``τ``
+about the centroid ``g_k`` of the matched points, optionally a scale ``σ``):
+``T(x) = (1 + σ) R(ω) (x − g) + g + τ``. The energy
+
+    Σ_k [ Σ_i a_ki ‖T(m_ki) − c_ki‖² + Σ_i b_ki (n_kiᵀ T(m_ki) − n_kiᵀ p_ki)² ] + priors
+
+is then quadratic in ``x = (Δθ, Δψ_1..Δψ_K, δ_1..δ_K)`` and minimised exactly under the
+coefficient bounds (:func:`facefit.fitting.solver.solve_bounded_quadratic`).
+
+Why point-to-plane and why jointly: the data term is a distance to a *surface*. A point
+target ``c = p`` held fixed for the iteration behaves like a spring that keeps each vertex
+where it slid to, so the tangential placement of the face (where the lips, the nose tip
+and the eye corners sit on the scan) converges at the slow rate of point-to-point ICP; the
+plane residual ``nᵀ(m − p)`` leaves tangential motion free, so the coefficients and the
+poses go straight to where the shape of the whole face fits. Solving the poses in the same
+system matters for the same reason: a pose step with the shape fixed and a shape step with
+the pose fixed trade along the directions where the two are nearly interchangeable.
+
+The pose increments move the model against the scan targets, so they enter only the data
+rows. The Laplacian detail term regularises the offsets ``U*`` alone (the detail the model
+cannot express), so it does not enter this step; see :func:`normal_offset_step`.
+
+Point targets ``(a, c)`` carry everything that is a point pair rather than a surface: the
+closest-vertex branch of point clouds, landmarks and the folded scan-to-model term.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
+
+from facefit.fitting.solver import (
+    CoefficientBounds,
+    Jacobians,
+    factor_spd,
+    solve_bounded_quadratic,
+)
+from facefit.geometry.transforms import Similarity
+
+#: Prior weight on each pose increment (per unit of rotation in radians and of translation
+#: in mm): only keeps the system definite when a scan barely constrains a direction.
+POSE_PRECISION = 1e-6
+
+
+@dataclasses.dataclass
+class ScanData:
+    """The linearised data of one scan for one joint step (model frame, mm).
+
+    Attributes
+    ----------
+    instance : (N, 3)
+        The current instance ``m_k`` (with any fixed offsets ``U*``) on the fitted mesh.
+    jacobians : Jacobians
+        ``J_θ``, ``J_ψ`` at the current coefficients (shared by all scans of a linear
+        model: pass the same object).
+    point_weights : (N,)
+        ``a_ki``: weights of point targets (λ included).
+    point_targets : (N, 3)
+        ``c_ki``; ignored where the weight is 0.
+    plane_weights : (N,)
+        ``b_ki``: weights of plane pairs (λ included).
+    plane_normals : (N, 3)
+        Unit normals ``n_ki`` of the scan at the plane pairs.
+    plane_points : (N, 3)
+        Points ``p_ki`` on the scan planes.
+    centre : (3,)
+        ``g_k``, the pivot of the pose increment (model frame, mm): near the data's
+        centroid for a well-conditioned system, and the same for every step that reuses
+        a Hessian (the Hessian's pose columns are taken about it).
+    """
+
+    instance: np.ndarray
+    jacobians: Jacobians
+    point_weights: np.ndarray
+    point_targets: np.ndarray
+    plane_weights: np.ndarray
+    plane_normals: np.ndarray
+    plane_points: np.ndarray
+    centre: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class JointPriors:
+    """Priors of the joint step besides the coefficient Gaussians and bounds.
+
+    Attributes
+    ----------
+    bounds : CoefficientBounds
+        Gaussian precisions and box bounds of ``θ`` and ``ψ`` (``pinned`` holds stacked
+        values to keep fixed, e.g. a designated neutral's ``ψ = 0``).
+    expression_sparsity : (n_ex,)
+        ``ℓ_j`` of the sparsity term ``Σ_k Σ_j ℓ_j ψ_kj`` (an L1 norm for weights bounded
+        below by 0; it is linear inside the bounded solve).
+    with_scale : bool
+        Also estimate a scale increment per scan.
+    scale_bounds : list of (float, float), optional
+        Per scan, the allowed range of the pose scale (with ``with_scale``).
+    """
+
+    bounds: CoefficientBounds
+    expression_sparsity: np.ndarray
+    with_scale: bool = False
+    scale_bounds: tuple | None = None
+
+
+def pose_columns(points: np.ndarray, centre: np.ndarray, with_scale: bool) -> np.ndarray:
+    """Jacobian ``(N, 3, q)`` of ``T(x)`` at ``δ = 0`` for points ``(N, 3)``.
+
+    Columns: rotation ``ω`` (3, ``∂/∂ω (ω × v) = −[v]×``), translation ``τ`` (3) and, with
+    ``with_scale``, the scale ``σ`` (``v``), where ``v = x − g``.
+    """
+    v = points - centre
+    q = 7 if with_scale else 6
+    out = np.zeros((len(points), 3, q))
+    # e_j × v for the unit axes e_j
+    out[:, 0, 1], out[:, 0, 2] = v[:, 2], -v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = -v[:, 2], v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = v[:, 1], -v[:, 0]
+    out[:, [0, 1, 2], [3, 4, 5]] = 1.0
+    if with_scale:
+        out[:, :, 6] = v
+    return out
+
+
+def pose_increment(step: np.ndarray, centre: np.ndarray) -> Similarity:
+    """The model-frame motion ``T`` of a pose increment ``(ω, τ[, σ])`` about ``centre``."""
+    spin = Rotation.from_rotvec(step[:3]).as_matrix()
+    grow = float(np.exp(step[6])) if len(step) > 6 else 1.0   # 1 + σ to first order, > 0
+    return Similarity(grow, spin, centre + step[3:6] - grow * spin @ centre)
+
+
+def _rows_along(jacobians: Jacobians, rows: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``nᵢᵀ [J_θ | J_ψ]ᵢ`` ``(M, n_id + n_ex)`` at fitted-mesh vertices ``rows`` ``(M,)``
+    for normals ``(M, 3)``."""
+    per = jacobians.fitted_coordinates
+    out = normals[:, 0, None].astype(np.float32) * per[0][rows]
+    out += normals[:, 1, None].astype(np.float32) * per[1][rows]
+    out += normals[:, 2, None].astype(np.float32) * per[2][rows]
+    return out
+
+
+def _pull_back(jacobians: Jacobians, field: np.ndarray) -> np.ndarray:
+    """``[J_θ | J_ψ]ᵀ f`` ``(n_id + n_ex, q)`` for a fitted-mesh field ``f`` ``(N, 3, q)``."""
+    n, q = field.shape[0], field.shape[2]
+    flat = field.reshape(n, 3 * q)
+    if jacobians.lift is not None:
+        flat = jacobians.lift.T @ flat
+    basis = jacobians.basis
+    return basis.reshape(-1, basis.shape[2]).T @ flat.reshape(-1, q)
+
+
+@dataclasses.dataclass
+class JointStep:
+    """Result of :func:`joint_step`.
+
+    Attributes
+    ----------
+    identity : (n_id,)
+    expressions : (K, n_ex)
+    motions : list of Similarity
+        Per scan, the model-frame motion ``T_k``; the new pose is ``pose_k ∘ T_k``.
+    hessian : (P, P)
+        The Gauss–Newton Hessian of the step.
+    """
+
+    identity: np.ndarray
+    expressions: np.ndarray
+    motions: list[Similarity]
+    hessian: np.ndarray
+
+
+def _layout(n_id: int, n_ex: int, n_scans: int, q: int):
+    ex = [slice(n_id + k * n_ex, n_id + (k + 1) * n_ex) for k in range(n_scans)]
+    start = n_id + n_scans * n_ex
+    pose = [slice(start + k * q, start + (k + 1) * q) for k in range(n_scans)]
+    return ex, pose, start + n_scans * q
+
+
+def joint_hessian(scans: list[ScanData], priors: JointPriors) -> np.ndarray:
+    """The Gauss–Newton Hessian ``(P, P)`` in ``(θ, ψ_1..ψ_K, δ_1..δ_K)``, priors included."""
+    jac0 = scans[0].jacobians
+    n_id, n_ex, n_scans = jac0.n_identity, jac0.n_expression, len(scans)
+    q = 7 if priors.with_scale else 6
+    ex, pose, size = _layout(n_id, n_ex, n_scans, q)
+    hessian = np.zeros((size, size))
+    shared = all(s.jacobians is jac0 for s in scans)
+    metrics = [s.jacobians.coarse(sp.diags(s.point_weights, format="csr")) for s in scans]
+    if shared:
+        hessian[:n_id, :n_id] = jac0.gram(sum(metrics), 0, 0)
+    for k, (s, metric) in enumerate(zip(scans, metrics, strict=True)):
+        jac = s.jacobians
+        if not shared:
+            hessian[:n_id, :n_id] += jac.gram(metric, 0, 0)
+        cross = jac.gram(metric, 0, 1)
+        hessian[:n_id, ex[k]] += cross
+        hessian[ex[k], :n_id] += cross.T
+        hessian[ex[k], ex[k]] += jac.gram(metric, 1, 1)
+        # point targets' pose columns
+        columns = pose_columns(s.instance, s.centre, priors.with_scale)
+        weighted = s.point_weights[:, None, None] * columns
+        coupling = _pull_back(jac, weighted)                     # (n_id + n_ex, q)
+        pp = np.einsum("ncq,ncr->qr", columns, weighted)
+        # plane pairs: one row each
+        rows = np.flatnonzero(s.plane_weights > 0)
+        if len(rows):
+            b = s.plane_weights[rows]
+            n = s.plane_normals[rows]
+            coefficient_rows = _rows_along(jac, rows, n)        # (M, n_id + n_ex) float32
+            pose_rows = np.einsum("mc,mcq->mq", n, columns[rows])
+            weighted_rows = b[:, None].astype(np.float32) * coefficient_rows
+            block = (coefficient_rows.T @ weighted_rows).astype(np.float64)
+            hessian[:n_id, :n_id] += block[:n_id, :n_id]
+            hessian[:n_id, ex[k]] += block[:n_id, n_id:]
+            hessian[ex[k], :n_id] += block[n_id:, :n_id]
+            hessian[ex[k], ex[k]] += block[n_id:, n_id:]
+            coupling = coupling + weighted_rows.T.astype(np.float64) @ pose_rows
+            pp = pp + pose_rows.T @ (b[:, None] * pose_rows)
+        hessian[:n_id, pose[k]] = coupling[:n_id]
+        hessian[pose[k], :n_id] = coupling[:n_id].T
+        hessian[ex[k], pose[k]] = coupling[n_id:]
+        hessian[pose[k], ex[k]] = coupling[n_id:].T
+        hessian[pose[k], pose[k]] = pp
+    precision, _, _ = priors.bounds.stacked(n_scans)
+    diagonal = np.concatenate([precision, np.full(n_scans * q, POSE_PRECISION)])
+    hessian[np.diag_indices_from(hessian)] += diagonal
+    return hessian
+
+
+def joint_gradient(scans: list[ScanData], priors: JointPriors, identity: np.ndarray,
+                   expressions: np.ndarray) -> np.ndarray:
+    """Half the energy's gradient ``(P,)`` at the current point (``δ = 0``)."""
+    jac0 = scans[0].jacobians
+    n_id, n_ex, n_scans = jac0.n_identity, jac0.n_expression, len(scans)
+    q = 7 if priors.with_scale else 6
+    ex, pose, size = _layout(n_id, n_ex, n_scans, q)
+    gradient = np.zeros(size)
+    for k, s in enumerate(scans):
+        m = s.instance
+        plane_residual = s.plane_weights * np.einsum("ij,ij->i", s.plane_normals,
+                                                     m - s.plane_points)
+        # point and plane residuals as one force field on the vertices
+        force = (s.point_weights[:, None] * (m - s.point_targets)
+                 + plane_residual[:, None] * s.plane_normals)
+        g_id, g_ex = s.jacobians.transpose(force)
+        gradient[:n_id] += g_id
+        gradient[ex[k]] = g_ex
+        columns = pose_columns(m, s.centre, priors.with_scale)
+        gradient[pose[k]] = np.einsum("ncq,nc->q", columns, force)
+    precision, _, _ = priors.bounds.stacked(n_scans)
+    current = np.concatenate([identity, np.asarray(expressions).ravel()])
+    gradient[: n_id + n_scans * n_ex] += precision * current
+    gradient[n_id: n_id + n_scans * n_ex] += 0.5 * np.tile(priors.expression_sparsity,
+                                                           n_scans)
+    return gradient
+
+
+def joint_step(scans: list[ScanData], priors: JointPriors, identity: np.ndarray,
+               expressions: np.ndarray, poses: list[Similarity]) -> JointStep:
+    """One exact Gauss–Newton step (the exact minimiser of the linearised energy).
+
+    Parameters
+    ----------
+    scans : list of ScanData
+        One per scan, linearised at the current point.
+    priors : JointPriors
+    identity : (n_id,)
+    expressions : (K, n_ex)
+        The current coefficients.
+    poses : list of Similarity
+        Current poses (model → scan); only their scale is read, for the scale bounds.
+
+    Returns
+    -------
+    JointStep
+    """
+    n_id = len(identity)
+    n_scans, n_ex = np.shape(expressions)
+    q = 7 if priors.with_scale else 6
+    hessian = joint_hessian(scans, priors)
+    gradient = joint_gradient(scans, priors, identity, expressions)
+    _, lower, upper = priors.bounds.stacked(n_scans)
+    current = np.concatenate([identity, np.asarray(expressions).ravel()])
+    pose_lower = np.full((n_scans, q), -np.inf)
+    pose_upper = np.full((n_scans, q), np.inf)
+    if priors.with_scale and priors.scale_bounds is not None:
+        for k, (pose, (low, high)) in enumerate(zip(poses, priors.scale_bounds, strict=True)):
+            pose_lower[k, 6] = np.log(low / pose.scale)
+            pose_upper[k, 6] = np.log(high / pose.scale)
+    lo = np.concatenate([lower - current, pose_lower.ravel()])
+    hi = np.concatenate([upper - current, pose_upper.ravel()])
+    hi = np.maximum(hi, lo)
+    size = len(lo)
+    at_lower = np.zeros(size, bool)
+    at_upper = np.zeros(size, bool)
+    at_lower[: len(current)] = current <= lower
+    at_upper[: len(current)] = current >= upper
+    step = solve_bounded_quadratic(hessian, -gradient, lo, hi, active=(at_lower, at_upper))
+    coefficients = current + step[: len(current)]
+    motions = [pose_increment(step[len(current) + k * q: len(current) + (k + 1) * q],
+                              s.centre) for k, s in enumerate(scans)]
+    return JointStep(coefficients[:n_id], coefficients[n_id:].reshape(n_scans, n_ex),
+                     motions, hessian)
+
+
+def joint_energy(scans: list[ScanData], priors: JointPriors, identity: np.ndarray,
+                 expressions: np.ndarray, instances: list[np.ndarray] | None = None) -> float:
+    """The step's quadratic energy at the current point, or with the instances replaced
+    by ``instances`` (``(N, 3)`` per scan, e.g. moved by their motions); for tests."""
+    precision, _, _ = priors.bounds.stacked(len(scans))
+    current = np.concatenate([identity, np.asarray(expressions).ravel()])
+    energy = float(np.sum(precision * current**2))
+    energy += float(np.sum(priors.expression_sparsity * np.asarray(expressions)))
+    for k, s in enumerate(scans):
+        m = s.instance if instances is None else instances[k]
+        diff = m - s.point_targets
+        energy += float(np.einsum("i,ij,ij->", s.point_weights, diff, diff))
+        plane = np.einsum("ij,ij->i", s.plane_normals, m - s.plane_points)
+        energy += float(np.sum(s.plane_weights * plane**2))
+    return energy
+
+
+def normal_offset_step(scans: list[ScanData], operator: sp.csr_matrix, directions: np.ndarray,
+                       offsets: np.ndarray, *, regularizer_weights: np.ndarray,
+                       offset_weight: float) -> np.ndarray:
+    """Exact minimiser over per-vertex offsets along fixed directions, the rest fixed.
+
+    ``U* = s ⊙ d``: one scalar ``s_i`` per vertex along the unit direction ``d_i`` (the
+    personalised neutral's normal). Detail along the normal is what a person adds to a
+    model; a tangential offset would only slide vertices along the surface, which the data
+    term cannot see and which moves features away from their semantic place. With the IRLS
+    weights ``ω`` of the Charbonnier detail term ``Φ(L U*)`` fixed, the energy
+
+        Σ_k [data_k(m_k + s ⊙ d)] + Σ_i ω_i ‖(L (s ⊙ d))_i‖² + μ ‖s‖²
+
+    is quadratic in ``s`` with an ``N × N`` sparse SPD matrix (the data weights projected
+    on ``d``, ``Σ_c D_c Lᵀ Ω L D_c``, ``μ I``), solved by one sparse Cholesky factorisation.
+
+    Parameters
+    ----------
+    scans : list of ScanData
+        Linearised at the current point; ``instance`` includes the current offsets.
+    operator : (N, N) sparse
+        The detail operator ``L``.
+    directions : (N, 3)
+        Unit directions ``d``.
+    offsets : (N,)
+        The current ``s`` (mm), contained in every ``instance``.
+    regularizer_weights : (N,)
+        ``ω`` (γ and the scan count included).
+    offset_weight : float
+        ``μ``.
+
+    Returns
+    -------
+    (N,)
+        The new ``s`` (mm).
+    """
+    n = len(directions)
+    diagonal = np.full(n, float(offset_weight))
+    rhs = np.zeros(n)
+    for s in scans:
+        base = s.instance - offsets[:, None] * directions
+        along = np.einsum("ij,ij->i", s.plane_normals, directions)
+        diagonal += s.point_weights + s.plane_weights * along**2
+        rhs += s.point_weights * np.einsum("ij,ij->i", directions, s.point_targets - base)
+        rhs += s.plane_weights * along * np.einsum("ij,ij->i", s.plane_normals,
+                                                   s.plane_points - base)
+    weighted = sp.diags(np.sqrt(regularizer_weights)) @ operator
+    stacked = sp.vstack([weighted @ sp.diags(directions[:, c]) for c in range(3)])
+    matrix = (stacked.T @ stacked + sp.diags(diagonal)).tocsr()
+    return factor_spd(matrix)(rhs[:, None])[:, 0]

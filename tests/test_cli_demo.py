@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from importlib.resources import files
 from pathlib import Path
 
@@ -27,6 +28,10 @@ def demo_out(tmp_path_factory) -> Path:
     result = runner.invoke(app, ["demo", "-o", str(out), "--quick"])
     assert result.exit_code == 0, result.output
     assert "report.html" in result.stdout
+    # the printed time is the command's wall time: the stages plus loading and writing
+    seconds = float(re.search(r"time: ([\d.]+) s", result.stdout).group(1))
+    stages = json.loads((out / "report.json").read_text())["timings_s"]
+    assert seconds >= sum(stages.values()), (seconds, stages)
     return out
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -27,18 +28,65 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # click's plain help: flags show as flags (``--quick``), options with their value
+    rich_markup_mode=None,
 )
 console = Console(stderr=True)
 out = Console()
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        out.print(f"facefit {version('facefit')}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_version, is_eager=True,
+        help="Print facefit's version and exit.")] = False,
+) -> None:
+    """Personalise statistical 3D face models to scans, then track and animate."""
+
+
 def _setup_logging(verbose: bool) -> None:
+    """facefit's messages (INFO, or DEBUG with ``-v``); other libraries' only from WARNING."""
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
+        level=logging.WARNING,
         format="%(message)s",
         handlers=[RichHandler(console=console, show_path=False, show_time=False)],
         force=True,
     )
+    logging.getLogger("facefit").setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+#: Values accepted by the ``--units`` options.
+SCAN_UNITS = ("auto", "mm", "cm", "m")
+SEQUENCE_UNITS = ("mm", "m")
+
+
+def _choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
+    """``value`` when it is one of ``allowed``, else the one-line error naming the option."""
+    if value not in allowed:
+        raise FacefitError(f"{option} must be one of {', '.join(allowed)}; got {value!r}")
+    return value
+
+
+def _check_model_argument(name: str) -> None:
+    """Fail early, saying what was looked for, when ``name`` is a folder holding no model."""
+    path = Path(name)
+    if not path.is_dir():
+        return
+    markers = ("generic_neutral_mesh.obj", "vertex_indices.json")
+    if not any((path / m).is_file() for m in markers):
+        raise FacefitError(
+            f"{path}: folder is not a face model: a model folder is an ICT-FaceKit folder "
+            f"({', '.join(markers)}, identity000.obj ...), found neither file; other models "
+            "are files (facefit .npz, eos .bin, FLAME .pkl/.npz, BFM .h5, FaceWarehouse "
+            ".bin) or built-in names (facefit models)")
 
 
 def handle_errors(func):
@@ -85,6 +133,7 @@ def info_command(
     """Print a model's size, components, expression names, landmarks and units."""
     from facefit.models import load_model
 
+    _check_model_argument(model)
     options = {"expressions": expressions} if expressions else {}
     m = load_model(model, **options)
     table = Table(show_header=False, title=f"{m.name} ({m.kind})")
@@ -121,13 +170,22 @@ def animate_command(
     fmt: Annotated[str | None, typer.Option(
         "--format", help="gltf, obj-seq or ply-seq (default: from the -o suffix).")] = None,
     embed: Annotated[bool, typer.Option(
-        help="For .gltf: embed the buffer instead of writing OUT.bin.")] = False,
+        "--embed", help="For .gltf: embed the buffer instead of writing OUT.bin.")] = False,
+    no_pose: Annotated[bool, typer.Option(
+        "--no-pose", help="glTF: leave out the head pose of a coefficients.csv (rotation "
+                          "and translation of the node).")] = False,
+    no_target_normals: Annotated[bool, typer.Option(
+        "--no-target-normals", help="glTF: leave the NORMAL offsets out of the morph targets "
+                                    "(smaller file; shading then ignores expressions).")] = False,
+    units: Annotated[str, typer.Option(
+        help="Mesh sequences: mm or m (glTF is always in metres).")] = "mm",
     overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
     """Animate a model with expression curves: a glTF morph-target rig or a mesh sequence.
 
-    glTF positions are in metres (glTF's unit); mesh sequences stay in millimetres.
+    glTF positions are in metres (glTF's unit) and carry the head pose of a facefit
+    coefficients.csv; mesh sequences are in millimetres unless --units m.
     """
     from facefit._atomic import check_output_folder
     from facefit.animation import (
@@ -136,6 +194,7 @@ def animate_command(
         write_gltf,
         write_mesh_sequence,
     )
+    from facefit.animation.curves import check_fps, head_pose
     from facefit.animation.gltf import check_gltf_output
     from facefit.animation.sequences import SIDECAR
     from facefit.errors import InvalidInputError
@@ -156,6 +215,11 @@ def animate_command(
                                 f"got {output}")
     if fmt != "gltf" and (suffix in (".glb", ".gltf") or output.is_file()):
         raise InvalidInputError(f"--format {fmt} writes a folder; {output} is a file name")
+    _choice("--units", units, SEQUENCE_UNITS)
+    if fmt == "gltf" and units != "mm":
+        raise InvalidInputError("--units applies to mesh sequences; glTF is always in metres")
+    check_fps(fps)
+    _check_model_argument(model)
     if fmt == "gltf":
         check_gltf_output(output, embed_buffer=embed, overwrite=overwrite)
     else:
@@ -164,24 +228,64 @@ def animate_command(
     face_model = load_model(model)
     mapped = map_curves_to_model(curves, face_model)
     if fmt == "gltf":
+        pose = None if no_pose else head_pose(curves)
         result = write_gltf(face_model, mapped.weights, mapped.times, output,
-                            embed_buffer=embed, overwrite=overwrite)
+                            embed_buffer=embed, overwrite=overwrite, head_pose=pose,
+                            target_normals=not no_target_normals)
         written = " + ".join(str(f) for f in result.files)
-        say(f"wrote {written}: {result.n_vertices:,} vertices, "
-            f"{len(result.target_names)} morph targets, {result.n_frames} keyframes "
-            f"({result.duration:.2f} s), positions in metres")
+        extras = [] if no_target_normals else ["target normals"]
+        if pose is not None:
+            extras.append("head pose")
+        say(f"wrote {written} ({result.size_bytes / 1e6:.1f} MB): {result.n_vertices:,} "
+            f"vertices, {len(result.target_names)} morph targets, {result.n_frames} keyframes "
+            f"({result.duration:.2f} s), positions in metres"
+            f"{'; with ' + ' and '.join(extras) if extras else ''}")
     else:
         kind = fmt.removesuffix("-seq")
         seq = write_mesh_sequence(face_model, mapped.weights, output, format=kind, fps=fps,
-                                  times=mapped.times, overwrite=overwrite)
+                                  times=mapped.times, overwrite=overwrite, units=units)
         say(f"wrote {output}: {len(seq.files)} {kind.upper()} frames + {seq.sidecar.name} "
-            f"({face_model.n_vertices:,} vertices, mm)")
+            f"({face_model.n_vertices:,} vertices, {units})")
     used = len(curves.names) - len(mapped.unmapped)
     say(f"curves: {used} of {len(curves.names)} columns mapped onto "
         f"{face_model.n_expression - len(mapped.missing)} of {face_model.n_expression} "
         "expressions")
     if mapped.unmapped:
         say(f"unmapped columns (ignored): {', '.join(mapped.unmapped)}")
+
+
+@app.command("export-livelink")
+@handle_errors
+def export_livelink_command(
+    curves_file: Annotated[Path, typer.Argument(
+        metavar="CURVES", help="Expression curves: a facefit coefficients.csv (or any CSV "
+                               "animate reads).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The Live Link Face CSV.")],
+    fps: Annotated[float, typer.Option(
+        help="Frame rate of the curves' rows and of the written timecodes.")] = 60.0,
+    overwrite: Overwrite = False,
+    verbose: Verbose = False,
+) -> None:
+    """Write expression curves as an Apple Live Link Face CSV (Unreal's importer, animate).
+
+    ARKit names in any spelling (ARKit, Live Link, ICT _L/_R) become the 52 Live Link
+    columns; shapes without a curve are 0, the head and eye rotations are written as 0.
+    """
+    from facefit.animation.curves import check_fps, read_curves, write_live_link
+
+    _setup_logging(verbose)
+    check_fps(fps)
+    curves = read_curves(curves_file, fps=fps)
+    mapping = write_live_link(curves, output, fps=fps, overwrite=overwrite)
+    used = len(curves.names) - len(mapping.unmapped)
+    out.print(f"wrote {output}: {curves.n_frames} frames at {fps:g} fps "
+              f"({curves.duration:.2f} s); {used} of {len(curves.names)} columns mapped onto "
+              f"{len(mapping.target_names) - len(mapping.missing)} of "
+              f"{len(mapping.target_names)} Live Link blendshapes", highlight=False,
+              soft_wrap=True)
+    if mapping.unmapped:
+        out.print(f"unmapped columns (left out): {', '.join(mapping.unmapped)}",
+                  highlight=False, soft_wrap=True)
 
 
 class _Progress:
@@ -220,15 +324,23 @@ def _landmark_list(landmarks: list[Path] | None, n_inputs: int, what: str = "sca
 
 def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path] | None,
                         units: str, out_dir: Path, *, overwrite: bool = False,
-                        **options) -> Path:
-    """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``)."""
+                        started: float | None = None, **options) -> Path:
+    """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``).
+
+    ``started`` (``time.perf_counter()`` at the command's start) makes the printed time the
+    command's wall time.
+    """
     from facefit._options import check_subdivision
     from facefit.fitting.outputs import check_output_folder, write_personalization
     from facefit.fitting.personalize import PersonalizeOptions, personalize
     from facefit.models import load_model
 
+    started = time.perf_counter() if started is None else started
+    _choice("--units", units, SCAN_UNITS)
+    _landmark_list(landmarks, len(scans))
     opts = PersonalizeOptions.from_kwargs(**options)  # bad values fail before any work
     check_output_folder(out_dir, marker="report.json", overwrite=overwrite)
+    _check_model_argument(model_name)
     model = load_model(model_name)
     check_subdivision(model, opts.subdivide)  # memory estimate before the fit
     console.print(f"model [bold]{escape(model.name)}[/]: {model.n_vertices:,} vertices, "
@@ -237,7 +349,9 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
         result = personalize(model, [str(s) for s in scans],
                              _landmark_list(landmarks, len(scans)), units=units,
                              progress=progress, **options)
-    write_personalization(result, out_dir)
+        progress("writing", 0, 1)
+        write_personalization(result, out_dir)
+        progress("writing", 1, 1)
     table = Table("scan", "generic RMS (mm)", "personalised RMS (mm)", "personalised median",
                   title="fit → scan distance")
     for fit in result.fits:
@@ -246,12 +360,12 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
         table.add_row(escape(fit.name), f"{g['rms']:.3f}", f"{p['rms']:.3f}",
                       f"{p['median']:.3f}")
     out.print(table)
-    total = sum(result.timings.values())
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())
     out.print(f"personalised model: {out_dir / 'personalized.npz'}\n"
               f"identity fit:       {out_dir / 'identity.npz'}\n"
               f"fitted meshes:      {out_dir / 'fits'}\n"
               f"report:             {out_dir / 'report.html'} (and report.json)\n"
-              f"time: {total:.1f} s")
+              f"time: {time.perf_counter() - started:.1f} s ({stages} s)", highlight=False)
     return out_dir
 
 
@@ -271,9 +385,12 @@ def personalize_command(
     verbose: Verbose = False,
 ) -> None:
     """Personalise a model to scans of one person (the paper's two-pass fit)."""
+    started = time.perf_counter()
     _setup_logging(verbose)
+    if subdivide < 0:
+        raise FacefitError(f"--subdivide must be 0 or more levels, got {subdivide}")
     run_personalization(model, scans, landmarks, units, output, overwrite=overwrite,
-                        subdivide=subdivide)
+                        started=started, subdivide=subdivide)
 
 
 @app.command("track")
@@ -295,14 +412,20 @@ def track_command(
     from facefit.fitting.outputs import check_output_folder
     from facefit.fitting.tracking import TrackOptions, expand_frames, track, write_tracking
 
+    started = time.perf_counter()
     _setup_logging(verbose)
+    _choice("--units", units, SCAN_UNITS)
     TrackOptions.from_kwargs(temporal_weight=temporal_weight)  # bad values fail first
     check_output_folder(output, marker="coefficients.csv", overwrite=overwrite)
+    _check_model_argument(model)
     paths = expand_frames(frames)
+    marks = _landmark_list(landmarks, len(paths), "frame")
     with _Progress() as progress:
-        result = track(model, paths, landmarks=_landmark_list(landmarks, len(paths), "frame"),
-                       units=units, progress=progress, temporal_weight=temporal_weight)
-    write_tracking(result, output)
+        result = track(model, paths, landmarks=marks, units=units, progress=progress,
+                       temporal_weight=temporal_weight)
+        progress("writing", 0, 1)
+        write_tracking(result, output)
+        progress("writing", 1, 1)
     table = Table("frame", "fit→scan RMS (mm)", "median (mm)", "main expressions")
     for fit in result.frames:
         stats = fit.metrics["fit_to_scan"]
@@ -312,9 +435,10 @@ def track_command(
         table.add_row(escape(fit.name), f"{stats['rms']:.3f}", f"{stats['median']:.3f}",
                       escape(top) or "neutral")
     out.print(table)
-    out.print(f"{len(result.frames)} frame(s) in {result.seconds:.1f} s "
-              f"({len(result.frames) / max(result.seconds, 1e-9):.1f} frames/s)\n"
-              f"coefficients: {output / 'coefficients.csv'}\nfitted meshes: {output / 'fits'}")
+    out.print(f"{len(result.frames)} frame(s) in {time.perf_counter() - started:.1f} s "
+              f"(tracking {len(result.frames) / max(result.seconds, 1e-9):.1f} frames/s)\n"
+              f"coefficients: {output / 'coefficients.csv'}\nfitted meshes: {output / 'fits'}\n"
+              f"report:       {output / 'report.html'} (and report.json)", highlight=False)
 
 
 #: ``--quick``: enough iterations for the personalised fit to beat the generic one on every
@@ -356,20 +480,22 @@ def demo_command(
 
     Three scans (neutral, smile, open jaw) of one synthetic person, posed randomly, one in metres.
     """
+    started = time.perf_counter()
     _setup_logging(verbose)
     folder, scans, landmarks = _example_scans()
     console.print(f"example scans: {escape(', '.join(s.name for s in scans))} "
                   f"(with 68 landmarks each) from {escape(str(folder))}", highlight=False)
     run_personalization("default", scans, landmarks, "auto", output, overwrite=overwrite,
-                        **(DEMO_QUICK_OPTIONS if quick else {}))
+                        started=started, **(DEMO_QUICK_OPTIONS if quick else {}))
     out.print(
         "\nWhat happened: pass 1 fitted one identity for the person and an expression and "
         "pose per scan (units detected per file); pass 2 added per-vertex offsets shared by "
         "all scans on the subdivided model, capturing detail the generic model cannot.\n"
-        f"Open {escape(str(output / 'report.html'))} for error heat maps (generic vs "
-        "personalised). The fits/*.ply meshes lie in each scan's own frame and units, so "
-        "they overlay the scans; use personalized.npz with --model (e.g. facefit track, "
-        "facefit animate).", highlight=False, soft_wrap=True)
+        f"Open {escape(str(output / 'report.html'))} for an interactive 3D view of the fits "
+        "over the scans and error heat maps (generic vs personalised). The fits/*.ply "
+        "meshes lie in each scan's own frame and units, so they overlay the scans; use "
+        "personalized.npz with --model (e.g. facefit track, facefit animate).",
+        highlight=False, soft_wrap=True)
 
 
 def main() -> None:  # pragma: no cover - console-script entry point

@@ -95,7 +95,7 @@ def accessor(gltf: pygltflib.GLTF2, blob: bytes, index: int) -> np.ndarray:
     view = gltf.bufferViews[acc.bufferView]
     dtype = {pygltflib.FLOAT: np.float32, pygltflib.UNSIGNED_INT: np.uint32,
              pygltflib.UNSIGNED_SHORT: np.uint16}[acc.componentType]
-    width = {"SCALAR": 1, "VEC3": 3}[acc.type]
+    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}[acc.type]
     data = np.frombuffer(blob, dtype=dtype, count=acc.count * width,
                          offset=(view.byteOffset or 0) + (acc.byteOffset or 0))
     return data.reshape(acc.count, width)

@@ -39,7 +39,7 @@ def test_gltf_reads_back(tmp_path, ict_sphere, suffix):
     assert "Basis" not in names
     assert mesh.weights == [0.0] * 53
     assert len(prim.targets) == 53
-    assert all(set(t) == {"POSITION"} for t in prim.targets)  # no per-target normals
+    assert all(set(t) == {"POSITION", "NORMAL"} for t in prim.targets)  # per-target normals
 
     # neutral = personalised instance at the fitted identity, converted mm -> m
     base = accessor(gltf, blob, prim.attributes.POSITION).astype(np.float64)

@@ -5,8 +5,9 @@ Two layouts are recognised from the header:
 facefit ``coefficients.csv`` (written by ``facefit track``)
     ``frame,scale,rotvec_x,rotvec_y,rotvec_z,translation_x,translation_y,translation_z``,
     then one column per model expression name. ``frame`` is a label (the frame's file
-    stem). An optional ``time`` column gives seconds; without it frame ``k`` (0-based) is
-    at ``k / fps``.
+    stem). The pose columns may be left out altogether (``frame`` then the expression
+    columns: no head pose). An optional ``time`` column gives seconds; without it frame
+    ``k`` (0-based) is at ``k / fps``.
 
 Apple Live Link Face CSV (Epic's iOS app)
     ``Timecode,BlendShapeCount``, the 52 ARKit names in PascalCase (``EyeBlinkLeft`` ...),
@@ -15,7 +16,10 @@ Apple Live Link Face CSV (Epic's iOS app)
     fraction ``.fff``. Times are shifted so that the first row is at 0 s.
 
 Pose columns (facefit's similarity transform, Live Link's head/eye rotations) are kept
-apart from the expression weights in :attr:`ExpressionCurves.pose`.
+apart from the expression weights in :attr:`ExpressionCurves.pose`; :func:`head_pose`
+turns facefit's into a glTF head animation. Weights outside ``[0, 1]`` are reported by
+column and frame (Blender clamps them). :func:`write_live_link` writes curves as a Live Link
+Face CSV.
 """
 
 from __future__ import annotations
@@ -275,8 +279,56 @@ def read_curves(path: str | PathLike, *, fps: float = 30.0) -> ExpressionCurves:
         raise FileFormatError(path, f"row {r + 1} (frame {curves.frames[r]!r}), column "
                                     f"{curves.names[c]!r}: expected a weight within "
                                     f"±{MAX_ABS_WEIGHT:g}, found {weights[r, c]:g}")
-    check_weights(weights, str(path))  # warns about unusual values
+    warn_outside_unit_range(curves)
     return curves
+
+
+def _runs(rows: np.ndarray, labels: list[str], limit: int = 3) -> str:
+    """``rows`` (sorted indices) as frame ranges ``'f3–f7, f9'`` (first ``limit`` runs)."""
+    breaks = np.flatnonzero(np.diff(rows) > 1)
+    starts = np.r_[rows[0], rows[breaks + 1]]
+    ends = np.r_[rows[breaks], rows[-1]]
+    text = [labels[a] if a == b else f"{labels[a]}–{labels[b]}"
+            for a, b in zip(starts[:limit], ends[:limit], strict=True)]
+    return ", ".join(text) + (", …" if len(starts) > limit else "")
+
+
+def outside_unit_range(curves: ExpressionCurves, *, limit: int = 6) -> str | None:
+    """A description of the weights outside ``[0, 1]``, by column and frames, or ``None``.
+
+    E.g. ``"jawOpen (12 frames: 3–7, 20–26; 1.31 max), mouthClose (1 frame: 4; -0.02
+    min)"``; frames are the rows' labels (facefit's ``frame`` column, Live Link timecodes).
+    At most ``limit`` columns are named, the worst first.
+    """
+    w = curves.weights
+    outside = (w < 0.0) | (w > 1.0)
+    columns = np.flatnonzero(outside.any(axis=0))
+    if columns.size == 0:
+        return None
+    excess = np.maximum(w - 1.0, -w).max(axis=0)
+    columns = columns[np.argsort(-excess[columns], kind="stable")]
+    parts = []
+    for j in columns[:limit]:
+        rows = np.flatnonzero(outside[:, j])
+        low, high = w[:, j].min(), w[:, j].max()
+        extreme = f"{high:.3g} max" if high - 1.0 >= -low else f"{low:.3g} min"
+        parts.append(f"{curves.names[j]} ({len(rows)} frame{'s' if len(rows) > 1 else ''}: "
+                     f"{_runs(rows, curves.frames)}; {extreme})")
+    more = f", and {columns.size - limit} more column(s)" if columns.size > limit else ""
+    return ", ".join(parts) + more
+
+
+def warn_outside_unit_range(curves: ExpressionCurves) -> None:
+    """Log a warning naming the columns and frames whose weights leave ``[0, 1]``.
+
+    Blender clamps morph-target (shape key) weights to ``[0, 1]`` on import, three.js and
+    most engines do not, so such a rig plays differently in different tools.
+    """
+    text = outside_unit_range(curves)
+    if text:
+        where = f"{curves.source}: " if curves.source else ""
+        log.warning("%sweights outside [0, 1] in %s; Blender clamps them to [0, 1], three.js "
+                    "does not", where, text)
 
 
 def _read_table(path: Path) -> tuple[list[str], list[list[str]], list[int]]:
@@ -358,24 +410,27 @@ def _check_increasing(path: Path, times: np.ndarray, lines: list[int], column: s
 def _facefit(path: Path, header: list[str], rows: list[list[str]], lines: list[int],
              fps: float) -> ExpressionCurves:
     missing = [c for c in FACEFIT_POSE_NAMES if c not in header]
-    if missing:
+    pose_names = [] if len(missing) == len(FACEFIT_POSE_NAMES) else list(FACEFIT_POSE_NAMES)
+    if missing and pose_names:
         raise FileFormatError(path, f"line 1: missing column(s) {missing}; a facefit "
                                     f"coefficients.csv has frame,{','.join(FACEFIT_POSE_NAMES)},"
-                                    "<expression names>")
+                                    "<expression names> (or frame,<expression names> without "
+                                    "a pose)")
     reserved = {header[0], "time", *FACEFIT_POSE_NAMES}
     names = [h for h in header if h not in reserved]
     if not names:
-        raise FileFormatError(path, "line 1: no expression columns after the pose columns")
+        raise FileFormatError(path, "line 1: no expression columns after the "
+                                    + ("pose columns" if pose_names else "frame column"))
     weights = _numbers(path, header, rows, lines, names)
-    pose = _numbers(path, header, rows, lines, list(FACEFIT_POSE_NAMES))
+    pose = _numbers(path, header, rows, lines, pose_names)
     if "time" in header:
         times = _numbers(path, header, rows, lines, ["time"])[:, 0]
         _check_increasing(path, times, lines, "time")
     else:
         times = np.arange(len(rows)) / fps
     frames = [row[0] for row in rows]
-    return ExpressionCurves(times, names, weights, list(FACEFIT_POSE_NAMES), pose, frames,
-                            str(path), "facefit")
+    return ExpressionCurves(times, names, weights, pose_names, pose, frames, str(path),
+                            "facefit")
 
 
 def _live_link(path: Path, header: list[str], rows: list[list[str]], lines: list[int],
@@ -411,3 +466,108 @@ def _live_link(path: Path, header: list[str], rows: list[list[str]], lines: list
     _check_increasing(path, times, lines, "Timecode")
     return ExpressionCurves(times - times[0], names, weights, pose_names, pose, frames,
                             str(path), "live_link")
+
+
+# --------------------------------------------------------------------------- head pose
+#: Millimetres per unit of the frames a facefit pose may be in (mm, cm, m).
+_MM_PER_UNIT = np.array([1.0, 10.0, 1000.0])
+
+
+def head_pose(curves: ExpressionCurves) -> tuple[np.ndarray, np.ndarray] | None:
+    """The head pose of facefit curves as glTF wants it, or ``None`` without pose columns.
+
+    facefit's pose maps model millimetres into each frame's own units (``scale`` ≈ 1 for a
+    frame in mm, 0.001 in metres). The unit of each row is the one that brings the scale
+    nearest to 1; the scale itself (a few per cent of size correction) is left out, as the
+    rig keeps the model's size.
+
+    Returns
+    -------
+    rotvec : (T, 3) float64
+        Rotation vectors (radians), model frame → frame.
+    translation : (T, 3) float64
+        Translations in metres.
+    """
+    if curves.fmt != "facefit" or list(curves.pose_names) != list(FACEFIT_POSE_NAMES):
+        return None
+    pose = curves.pose
+    scale = pose[:, 0]
+    if np.any(scale <= 0):
+        k = int(np.flatnonzero(scale <= 0)[0])
+        raise InvalidInputError(f"{curves.source or 'curves'}: frame {curves.frames[k]!r} has "
+                                f"pose scale {scale[k]:g}; it must be positive")
+    unit = _MM_PER_UNIT[np.argmin(np.abs(np.log(scale[:, None] * _MM_PER_UNIT[None])), axis=1)]
+    return pose[:, 1:4].copy(), pose[:, 4:7] * (unit[:, None] * 1e-3)
+
+
+# ------------------------------------------------------------------ Live Link Face export
+#: ``BlendShapeCount`` of Live Link Face files: 52 blendshapes and 9 head/eye rotations.
+LIVE_LINK_SHAPE_COUNT = len(LIVE_LINK_NAMES) + len(LIVE_LINK_POSE_NAMES)
+
+
+def live_link_timecodes(times: np.ndarray, fps: float) -> list[str]:
+    """``HH:MM:SS:FF.fff`` timecodes of ``times`` (s, ``>= 0``) at ``fps`` frames per second.
+
+    The inverse of the reader: ``t = HH·3600 + MM·60 + SS + (FF + 0.fff) / fps``, exact to
+    half a thousandth of a frame.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    seconds = np.floor(t).astype(np.int64)
+    milliframes = np.round((t - seconds) * fps * 1000).astype(np.int64)
+    carry = milliframes >= round(fps * 1000)  # rounded up to the next second
+    seconds[carry] += 1
+    milliframes[carry] = 0
+    frame, sub = np.divmod(milliframes, 1000)
+    return [f"{s // 3600:02d}:{s // 60 % 60:02d}:{s % 60:02d}:{f:02d}.{m:03d}"
+            for s, f, m in zip(seconds.tolist(), frame.tolist(), sub.tolist(), strict=True)]
+
+
+def write_live_link(curves: ExpressionCurves, path: str | PathLike, *, fps: float = 60.0,
+                    overwrite: bool = False) -> NameMap:
+    """Write curves as an Apple Live Link Face CSV (the layout :func:`read_curves` reads).
+
+    Columns ``Timecode, BlendShapeCount``, the 52 Live Link blendshapes (any spelling of the
+    curve names is matched, see :func:`facefit.animation.names.name_map`; shapes without a
+    curve are 0) and the 9 head and eye rotations (written as 0: facefit's pose is not
+    converted). Times start at ``00:00:00:00.000``; reading the file back with the same
+    ``fps`` gives the same times (to a thousandth of a frame) and weights (to 1e-7).
+
+    Parameters
+    ----------
+    curves : ExpressionCurves
+    path : str or PathLike
+        The ``.csv`` to write (atomically).
+    fps : float, keyword-only
+        The timecodes' frame rate.
+    overwrite : bool, keyword-only
+        Replace an existing file.
+
+    Returns
+    -------
+    NameMap
+        How curve columns became Live Link columns (``unmapped``: columns left out).
+    """
+    from facefit._atomic import atomic_path, check_output_file
+
+    fps = check_fps(fps)
+    path = Path(path)
+    mapping = name_map(curves.names, LIVE_LINK_NAMES)
+    if curves.names and not mapping.pairs:
+        raise InvalidInputError(f"none of the curve columns ({_preview(curves.names)}) is an "
+                                "ARKit blendshape; nothing to write to Live Link")
+    check_output_file(path, overwrite=overwrite)
+    weights = mapping.apply(curves.weights)
+    codes = live_link_timecodes(curves.times - curves.times[0], fps)
+    header = ["Timecode", "BlendShapeCount", *LIVE_LINK_NAMES, *LIVE_LINK_POSE_NAMES]
+    zeros = ",".join(["0"] * len(LIVE_LINK_POSE_NAMES))
+    # one C-level format per row instead of a Python loop over cells
+    row_format = ",".join(["%.7g"] * len(LIVE_LINK_NAMES))
+    lines = [",".join(header)]
+    lines.extend(f"{code},{LIVE_LINK_SHAPE_COUNT},{row_format % tuple(w)},{zeros}"
+                 for code, w in zip(codes, weights.tolist(), strict=True))
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    if mapping.unmapped:
+        log.warning("%d curve column(s) are not ARKit blendshapes and were left out: %s",
+                    len(mapping.unmapped), ", ".join(mapping.unmapped))
+    return mapping

@@ -14,8 +14,14 @@ intended:
 - Target names are in ``mesh.extras.targetNames`` and ``primitive.extras.targetNames``
   (both loaders look there); no target is called ``Basis`` (Blender's name for the base
   shape key), an expression of that name is renamed ``Basis_expression``.
-- Per-vertex normals on the base mesh only; targets carry ``POSITION`` offsets alone, in
-  plain (non-sparse) accessors with the ``min``/``max`` the spec requires.
+- Per-vertex normals on the base mesh; each morph target carries its ``POSITION`` offsets
+  and, by default, its ``NORMAL`` offsets (the change of the unit vertex normals, so
+  three.js shades an open mouth or a raised brow correctly; ``target_normals=False`` leaves
+  them out: 12 bytes per vertex and target less, see the README for the measured sizes). Plain
+  (non-sparse) accessors, with the ``min``/``max`` the spec requires for positions.
+- With a head pose (facefit's ``coefficients.csv`` pose columns, see
+  :func:`facefit.animation.curves.head_pose`), the animation also drives the node's
+  ``rotation`` and ``translation`` (metres, in the frames' camera coordinates).
 - ``mesh.weights`` (the rest pose) are all zero.
 
 Morph targets are linear. For a model whose expression part is linear at a fixed identity
@@ -73,6 +79,10 @@ class GltfResult:
         Seconds from the first to the last keyframe.
     size_bytes : int
         Total size of the written files.
+    head_pose : bool
+        The animation drives the node's rotation and translation.
+    target_normals : bool
+        The morph targets carry ``NORMAL`` offsets.
     """
 
     path: Path
@@ -85,6 +95,8 @@ class GltfResult:
     n_frames: int
     duration: float
     size_bytes: int
+    head_pose: bool = False
+    target_normals: bool = True
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -100,6 +112,46 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     normals[ok] /= length[ok, None]
     normals[~ok] = (0.0, 0.0, 1.0)
     return normals
+
+
+def target_normal_deltas(base: np.ndarray, deltas: np.ndarray, faces: np.ndarray,
+                         base_normals: np.ndarray | None = None) -> np.ndarray:
+    """``NORMAL`` offsets ``(n_targets, N, 3)`` float32 of morph targets.
+
+    For target ``j``: the unit vertex normals of ``base + deltas[j]`` minus those of
+    ``base`` (``(N, 3)``), so a loader that adds ``w · offset`` (and renormalises) gets the
+    shaded normal of the full target at ``w = 1``.
+    """
+    if base_normals is None:
+        base_normals = vertex_normals(base, faces)
+    base_normals = np.asarray(base_normals, dtype=np.float64)
+    out = np.empty(deltas.shape, dtype=np.float32)
+    for j, delta in enumerate(deltas):  # one vectorised normal computation per target
+        if not delta.any():
+            out[j] = 0.0
+            continue
+        out[j] = vertex_normals(base.astype(np.float64) + delta, faces) - base_normals
+    return out
+
+
+def _pose_keys(head_pose, n_frames: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """glTF rotation (``(T, 4)`` x, y, z, w, sign-continuous) and translation keys."""
+    if head_pose is None:
+        return None
+    from scipy.spatial.transform import Rotation
+
+    rotvec, translation = (np.asarray(a, dtype=np.float64) for a in head_pose)
+    if rotvec.shape != (n_frames, 3) or translation.shape != (n_frames, 3):
+        raise InvalidInputError(f"head_pose must be (T, 3) rotation vectors and (T, 3) "
+                                f"translations for T = {n_frames} frames, got {rotvec.shape} "
+                                f"and {translation.shape}")
+    if not (np.isfinite(rotvec).all() and np.isfinite(translation).all()):
+        raise InvalidInputError("head pose contains NaN or inf")
+    quats = Rotation.from_rotvec(rotvec).as_quat()  # scalar last, as glTF
+    # q and -q are the same rotation; flip so neighbours interpolate the short way
+    flips = np.r_[1.0, np.sign(np.einsum("ij,ij->i", quats[1:], quats[:-1]) + 1e-300)]
+    quats *= np.cumprod(flips)[:, None]
+    return quats.astype(np.float32), translation.astype(np.float32)
 
 
 def target_deltas(model: FaceModel, identity=None) -> np.ndarray:
@@ -159,8 +211,9 @@ class _Packer:
 
 
 def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, identity=None,
-               drop_zero_targets: bool = False,
-               name: str | None = None) -> tuple[gl.GLTF2, bytes, dict]:
+               drop_zero_targets: bool = False, name: str | None = None,
+               head_pose: tuple[np.ndarray, np.ndarray] | None = None,
+               target_normals: bool = True) -> tuple[gl.GLTF2, bytes, dict]:
     """The glTF document and its binary buffer (see :func:`write_gltf` for the arguments).
 
     Returns
@@ -172,6 +225,7 @@ def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, iden
         ``target_names``, ``dropped_targets``, ``renamed_targets``.
     """
     weights = np.asarray(weights, dtype=np.float64)
+    pose_keys = _pose_keys(head_pose, len(np.asarray(times).reshape(-1)))
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     if weights.ndim != 2 or weights.shape != (times.size, model.n_expression):
         raise InvalidInputError(f"weights must have shape (T, n_ex) = ({times.size}, "
@@ -223,8 +277,25 @@ def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, iden
     targets = [{"POSITION": packer.add(d, kind=gl.VEC3, component=gl.FLOAT,
                                        target=gl.ARRAY_BUFFER, min_max=True)}
                for d in deltas]
+    if target_normals:
+        for target, n in zip(targets, target_normal_deltas(base, deltas, model.faces, normals),
+                             strict=True):
+            target["NORMAL"] = packer.add(n, kind=gl.VEC3, component=gl.FLOAT,
+                                          target=gl.ARRAY_BUFFER)
     i_time = packer.add(times32, kind=gl.SCALAR, component=gl.FLOAT, min_max=True)
     i_weight = packer.add(anim.reshape(-1), kind=gl.SCALAR, component=gl.FLOAT)
+    samplers = [gl.AnimationSampler(input=i_time, output=i_weight, interpolation="LINEAR")]
+    channels = [gl.AnimationChannel(sampler=0, target=gl.AnimationChannelTarget(
+        node=0, path="weights"))]
+    if pose_keys is not None:
+        for values, path in zip(pose_keys, ("rotation", "translation"), strict=True):
+            kind = gl.VEC4 if path == "rotation" else gl.VEC3
+            samplers.append(gl.AnimationSampler(
+                input=i_time, output=packer.add(values, kind=kind, component=gl.FLOAT),
+                interpolation="LINEAR"))
+            channels.append(gl.AnimationChannel(
+                sampler=len(samplers) - 1,
+                target=gl.AnimationChannelTarget(node=0, path=path)))
 
     extras = {"targetNames": names}
     primitive = gl.Primitive(attributes=gl.Attributes(POSITION=i_pos, NORMAL=i_normal),
@@ -238,12 +309,11 @@ def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, iden
         "expression_names": list(model.expression_names)}))
     gltf.scenes.append(gl.Scene(nodes=[0]))
     gltf.scene = 0
-    gltf.animations.append(gl.Animation(
-        name="expressions",
-        samplers=[gl.AnimationSampler(input=i_time, output=i_weight, interpolation="LINEAR")],
-        channels=[gl.AnimationChannel(sampler=0, target=gl.AnimationChannelTarget(
-            node=0, path="weights"))],
-    ))
+    if pose_keys is not None:  # the rest pose is the first frame's
+        gltf.nodes[0].rotation = pose_keys[0][0].astype(np.float64).tolist()
+        gltf.nodes[0].translation = pose_keys[1][0].astype(np.float64).tolist()
+    gltf.animations.append(gl.Animation(name="expressions", samplers=samplers,
+                                        channels=channels))
     blob = packer.blob()
     gltf.buffers.append(gl.Buffer(byteLength=len(blob)))
     return gltf, blob, {"target_names": names, "dropped_targets": dropped,
@@ -253,7 +323,9 @@ def build_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray, *, iden
 def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
                path: str | PathLike, *, identity=None, drop_zero_targets: bool = False,
                embed_buffer: bool = False, name: str | None = None,
-               overwrite: bool = False) -> GltfResult:
+               overwrite: bool = False,
+               head_pose: tuple[np.ndarray, np.ndarray] | None = None,
+               target_normals: bool = True) -> GltfResult:
     """Write an animated morph-target glTF 2.0 file of ``model``.
 
     Parameters
@@ -282,6 +354,13 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
         Replace an existing ``path`` (or ``<stem>.bin``) that facefit did not write; without
         it only an earlier facefit glTF (and the ``.bin`` its ``.gltf`` refers to) is
         replaced. A folder is never replaced.
+    head_pose : ((T, 3), (T, 3)) array_like, optional, keyword-only
+        Rotation vectors (radians) and translations (metres) of the head per keyframe
+        (e.g. :func:`facefit.animation.curves.head_pose`): the animation then also drives
+        the node's rotation and translation.
+    target_normals : bool, keyword-only
+        Write ``NORMAL`` offsets in every morph target (default); ``False`` leaves them out
+        (smaller file; loaders then shade every expression with the neutral's normals).
 
     Returns
     -------
@@ -299,7 +378,8 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
         raise InvalidInputError(f"glTF output must end in .glb or .gltf, got {path.name!r}")
     check_gltf_output(path, embed_buffer=embed_buffer, overwrite=overwrite)
     gltf, blob, info = build_gltf(model, weights, times, identity=identity,
-                                  drop_zero_targets=drop_zero_targets, name=name)
+                                  drop_zero_targets=drop_zero_targets, name=name,
+                                  head_pose=head_pose, target_normals=target_normals)
     files = [path]
     with contextlib.ExitStack() as stack:
         tmp = stack.enter_context(atomic_path(path))
@@ -319,7 +399,8 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
     size = sum(f.stat().st_size for f in files)
     result = GltfResult(path, files, model.n_vertices, len(model.faces), info["target_names"],
                         info["dropped_targets"], info["renamed_targets"], times.size,
-                        float(times[-1] - times[0]), size)
+                        float(times[-1] - times[0]), size, head_pose is not None,
+                        bool(target_normals))
     log.debug("wrote %s: %d vertices, %d morph targets, %d keyframes (%.2f s), %.1f MB",
              path, result.n_vertices, len(result.target_names), result.n_frames,
              result.duration, size / 1e6)

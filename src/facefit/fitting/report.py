@@ -204,7 +204,9 @@ def write_html_report(path: str | PathLike, *, title: str,
                        plotly=plotly)
     with atomic_path(path) as tmp:
         tmp.write_text(page, encoding="utf-8")
-    log.info("wrote report %s (%d sections, %d kB)", path, len(sections), len(page) // 1024)
+    # the name only: ``path`` is usually inside the output folder's temporary twin
+    log.debug("wrote %s (%d sections, %d kB)", Path(path).name, len(sections),
+              len(page) // 1024)
 
 
 def render_html(*, title: str, summary: Sequence[Mapping[str, object]],

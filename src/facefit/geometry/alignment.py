@@ -7,6 +7,7 @@ scale between them is the size ratio of two heads (close to 1) and is bounded by
 
 from __future__ import annotations
 
+import functools
 import logging
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from facefit.errors import FileFormatError, FittingError, InvalidInputError
+from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import Scan, vertex_normals
 from facefit.geometry.transforms import Similarity, umeyama
@@ -506,6 +507,9 @@ class AlignmentResult:
         Fraction of model sample points matched in the final ICP.
     candidate_scores : (H,) float64
         Score of every hypothesis after the coarse refinement.
+    refined : list of (float, Similarity)
+        The ``keep_best`` finely refined hypotheses as ``(score, scan → model)``, best
+        first: a caller with a better judge (a full fit) can try each.
     shape_coefficients : (K,) float64 or None
         Mode coefficients fitted alongside the pose when ``model_basis`` was given.
     """
@@ -516,9 +520,31 @@ class AlignmentResult:
     rms: float
     inlier_fraction: float
     candidate_scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    refined: list[tuple[float, Similarity]] = field(default_factory=list)
     shape_coefficients: np.ndarray | None = None
 
 
+def _naming_the_scan(func):
+    """Prefix an error of ``func(scan, ...)`` that names no file with the scan's path, so
+    that "ICP: only 0 usable correspondences" says which scan it is about."""
+
+    @functools.wraps(func)
+    def wrapper(scan, *args, **kwargs):
+        try:
+            return func(scan, *args, **kwargs)
+        except FileFormatError:
+            raise
+        except FacefitError as exc:
+            path = getattr(scan, "path", None)
+            if path is None or str(path) in str(exc):
+                raise
+            raise FittingError(f"{path}: automatic alignment failed: {exc} (is it a scan of "
+                               "a face? landmarks help)") from exc
+
+    return wrapper
+
+
+@_naming_the_scan
 def align_automatically(
     scan: Scan,
     model_vertices: np.ndarray,
@@ -664,6 +690,7 @@ def align_automatically(
         raise FittingError("automatic alignment: no hypothesis found correspondences")
     order = np.argsort([c[0] for c in coarse])
     best: tuple[float, IcpResult, np.ndarray | None] | None = None
+    refined: list[tuple[float, Similarity]] = []
     for k in order[:keep_best]:
         coefficients = None
         r = icp_similarity(
@@ -681,6 +708,7 @@ def align_automatically(
             )
             shaped = mv[fine_ids] + basis[fine_ids] @ coefficients
             sc = score_of(r.transform, shaped, w[fine_ids])
+        refined.append((sc, r.transform.inverse()))
         if best is None or sc < best[0]:
             best = (sc, r, coefficients)
     assert best is not None  # keep_best >= 1 and coarse is non-empty
@@ -696,6 +724,7 @@ def align_automatically(
         rms=r.rms,
         inlier_fraction=r.inlier_fraction,
         candidate_scores=np.array([c[0] for c in coarse]),
+        refined=sorted(refined, key=lambda c: c[0]),
         shape_coefficients=coefficients,
     )
 

@@ -40,6 +40,8 @@ PLOTLY_JS = "plotly.min.js"
 _YLORRD = ["#ffffcc", "#ffeda0", "#fed976", "#feb24c", "#fd8d3c", "#fc4e2a", "#e31a1c",
            "#bd0026", "#800026"]
 _NO_DATA = "#b4b4b4"
+#: Enlargement of the 3D view over plotly's default fit (the head fills the view at ~2).
+_ZOOM = 1.9
 #: Distances that are missing (NaN) are drawn at this fraction of the scale below zero,
 #: where the colour scale is grey.
 _NAN_FRACTION = 0.1
@@ -267,9 +269,14 @@ def mesh_viewer_html(items: list[ViewerItem], faces: list[np.ndarray], *,
     )
     for s, scene in enumerate(scenes):
         axis = {"visible": False}
+        # true proportions, enlarged: an orthographic view zooms through the aspect ratio,
+        # and "data" leaves room for any rotation of the bounding box (a small head)
+        extent = np.ptp(np.asarray(items[0].layers[s].vertices, dtype=np.float64), axis=0)
+        ratio = _ZOOM * extent / max(float(extent.max()), 1e-9)
         layout[scene] = {
             "domain": {"x": [s * width, (s + 1) * width], "y": [0, 0.95]},
-            "aspectmode": "data", "dragmode": "orbit",
+            "aspectmode": "manual", "dragmode": "orbit",
+            "aspectratio": dict(zip("xyz", ratio.tolist(), strict=True)),
             "camera": {"up": {"x": 0, "y": 1, "z": 0}, "eye": {"x": 0.0, "y": 0.05, "z": 0.85},
                        "projection": {"type": "orthographic"}},
             "xaxis": axis, "yaxis": axis, "zaxis": axis,

@@ -345,10 +345,13 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     check_subdivision(model, opts.subdivide)  # memory estimate before the fit
     console.print(f"model [bold]{escape(model.name)}[/]: {model.n_vertices:,} vertices, "
                   f"{model.n_identity} identity / {model.n_expression} expression components")
+    from facefit.fitting.report import attach_landmarks
+
+    marks = _landmark_list(landmarks, len(scans))
     with _Progress() as progress:
-        result = personalize(model, [str(s) for s in scans],
-                             _landmark_list(landmarks, len(scans)), units=units,
+        result = personalize(model, [str(s) for s in scans], marks, units=units,
                              progress=progress, **options)
+        attach_landmarks(result, marks)  # the report shows their residuals
         progress("writing", 0, 1)
         write_personalization(result, out_dir)
         progress("writing", 1, 1)

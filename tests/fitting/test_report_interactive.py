@@ -136,3 +136,24 @@ def test_tracking_report_html(tmp_path):
         assert f'id="{div}"' in page
     assert "f14" in page and "fits/f14.ply" in page
 
+
+
+def test_attach_landmarks_in_mm_and_ibug_order(tmp_path):
+    from types import SimpleNamespace
+
+    from facefit.fitting.report import attach_landmarks
+    from facefit.geometry.alignment import INNER51_ROWS
+
+    rng = np.random.default_rng(3)
+    inner = rng.uniform(-0.05, 0.05, size=(51, 3))  # a 51-point file, in metres
+    np.savetxt(tmp_path / "inner.txt", inner)
+    full = rng.uniform(-50, 50, size=(68, 3))
+    fits = [SimpleNamespace(scan=SimpleNamespace(to_mm=1000.0)),
+            SimpleNamespace(scan=SimpleNamespace(to_mm=1.0)),
+            SimpleNamespace(scan=SimpleNamespace(to_mm=1.0))]
+    attach_landmarks(SimpleNamespace(fits=fits), [str(tmp_path / "inner.txt"), full, None])
+    assert fits[0].landmarks.shape == (68, 3)
+    np.testing.assert_allclose(fits[0].landmarks[INNER51_ROWS], inner * 1000.0, atol=1e-9)
+    assert np.isnan(fits[0].landmarks[:17]).all()  # the jaw line is not in the file
+    np.testing.assert_allclose(fits[1].landmarks, full)
+    assert not hasattr(fits[2], "landmarks")

@@ -391,6 +391,33 @@ def _given_landmarks(fit, n: int) -> np.ndarray | None:
     return given if given.shape == (n, 3) else None
 
 
+def attach_landmarks(result, landmarks) -> None:
+    """Give each scan fit the landmarks it was given, for the report's residuals.
+
+    Sets ``fit.landmarks`` to ``(68, 3)`` mm in the scan frame, iBUG order, NaN rows for
+    landmarks a file does not have (51-point files), where ``fit`` has none yet.
+
+    Parameters
+    ----------
+    result : facefit.fitting.personalize.PersonalizationResult
+    landmarks : sequence or None
+        Per scan, in scan order: ``None``, a landmark file or an ``(L, 3)`` array in the
+        scan's units (as :func:`facefit.personalize` takes them).
+    """
+    from facefit.geometry.alignment import landmark_rows, read_landmarks
+
+    if landmarks is None:
+        return
+    for fit, given in zip(result.fits, landmarks, strict=True):
+        if given is None or getattr(fit, "landmarks", None) is not None:
+            continue
+        rows = (read_landmarks(given) if isinstance(given, str | PathLike)
+                else np.asarray(given, dtype=np.float64))
+        full = np.full((68, 3), np.nan)
+        full[landmark_rows(len(rows))] = rows * fit.scan.to_mm
+        fit.landmarks = full
+
+
 def _weights_figure(names: list[str], labels: list[str], weights: np.ndarray,
                     div_id: str) -> str:
     """Grouped bars: per item (scan), the weight of every expression active in some item."""

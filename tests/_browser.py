@@ -48,7 +48,8 @@ class Browser:
         self.log_path = self.profile / "stderr.log"
         self._log = open(self.log_path, "w")  # a file, so chromium never blocks on a pipe
         self.process = subprocess.Popen(
-            [executable, "--headless=new", "--no-sandbox", "--no-first-run",
+            [executable, "--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
+             "--no-first-run",
              "--disable-extensions", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
              "--remote-debugging-port=0", f"--user-data-dir={self.profile}",
              f"--window-size={width},{height}", "--hide-scrollbars", "about:blank"],

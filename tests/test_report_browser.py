@@ -86,6 +86,12 @@ def test_report_renders_in_chromium(reports, chromium, kind, tmp_path):
         after = browser.evaluate(first_x)
         assert before != after
         assert coloured_fraction(browser.screenshot("#view3d")) > 0.03
+        # and back to the first, which the page kept from the figure itself
+        browser.evaluate("(() => { const s = document.getElementById('view3d-pick');"
+                         " s.value = '0'; s.dispatchEvent(new Event('change')); return true; })()")
+        browser.next_frames()
+        assert browser.evaluate(first_x) == before
+        assert coloured_fraction(browser.screenshot("#view3d")) > 0.03
         # the scan points start hidden; the legend shows them
         hidden = browser.evaluate("document.getElementById('view3d').data[1].visible")
         assert hidden == "legendonly"

@@ -74,6 +74,7 @@ def test_viewer_carries_every_item_and_landmark_residuals():
     assert page.count("<option") == 3 and "item2</option>" in page
     data = viewer_data(page)
     assert len(data["items"]) == 3
+    assert data["items"][0] is None  # the first item is the figure's own data
     mesh, _points, _fitted, given, lines = data["items"][2]  # one scene: five traces
     np.testing.assert_allclose(decode(mesh["xyz"]).reshape(-1, 3), v * 1.02, atol=0.01)
     colour = decode(mesh["c"])
@@ -126,10 +127,11 @@ def test_tracking_report_html(tmp_path):
     data = viewer_data(page)
     # evenly spaced frames plus the worst one (the last here, RMS grows with k)
     assert len(data["items"]) == VIEW_FRAMES
-    first = decode(data["items"][0][0]["c"])
+    assert data["items"][0] is None
+    first = decode(data["items"][1][0]["c"])
     # the model sits on its noisy frame: fit → frame distances ~0.2 mm noise, never > 1.5
     assert np.nanmedian(first) < 0.4 and np.nanmax(first) < 1.5
-    points = decode(data["items"][0][1]["xyz"]).reshape(-1, 3)
+    points = decode(data["items"][1][1]["xyz"]).reshape(-1, 3)
     # frame points are drawn in the model frame (mm), not in metres of the frame
     assert np.median(np.linalg.norm(points, axis=1)) == pytest.approx(80.0, abs=1.0)
     for div in ("fitstats", "pose", "curves"):

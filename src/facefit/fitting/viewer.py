@@ -7,9 +7,10 @@ their distance to the fit (hidden at first; a legend entry toggles them), and la
 given and fitted, joined by their residuals. All colours share one scale with a colour
 bar; grey is "no data". The cameras of the scenes move together.
 
-The first item is drawn by plotly's own figure JSON; every item's arrays also travel as
-base64 ``int16`` (quantised to 1/32767 of each array's largest magnitude, ~0.005 mm for a
-head) so that switching items is a ``Plotly.restyle`` call. plotly.js itself is written
+The first item is drawn by plotly's own figure JSON (and kept by the page for switching
+back); the other items' arrays travel as base64 ``int16`` (quantised to 1/32767 of each
+array's largest magnitude, ~0.005 mm for a head) so that switching items is a
+``Plotly.restyle`` call. plotly.js itself is written
 once beside the report (:func:`write_plotly_js`) and loaded with a relative ``<script
 src>``, so a report works offline and from ``file://``.
 """
@@ -282,7 +283,8 @@ def mesh_viewer_html(items: list[ViewerItem], faces: list[np.ndarray], *,
             "xaxis": axis, "yaxis": axis, "zaxis": axis,
         }
     figure = go.Figure(data=traces, layout=layout)
-    payload = [_item_payload(item) for item in items]
+    # the first item is in the figure itself; the page keeps its arrays for switching back
+    payload = [None, *(_item_payload(item) for item in items[1:])]
     options = "".join(f'<option value="{k}">{html.escape(item.name)}</option>'
                       for k, item in enumerate(items))
     picker = (f'<label class="picker">{html.escape(label)}: <select id="{div_id}-pick" '
@@ -327,16 +329,26 @@ function facefitViewer(id){
   var gd=document.getElementById(id);
   var data=JSON.parse(document.getElementById(id+'-data').textContent);
   var pick=document.getElementById(id+'-pick');
-  if(pick){pick.addEventListener('change',function(){
-    var item=data.items[+pick.value];
-    item.forEach(function(t,k){
-      var xyz=facefitXYZ(t.xyz), upd={x:[xyz[0]],y:[xyz[1]],z:[xyz[2]]};
-      if(t.c){var c=facefitColour(t.c,data.nan);
-        if(gd.data[k].type==='mesh3d'){upd.intensity=[c];}else{upd['marker.color']=[c];}}
-      if(t.t){upd.text=[t.t];}
-      Plotly.restyle(gd,upd,[k]);
+  if(pick){
+    var first=gd.data.slice(0,data.items[1].length).map(function(t){
+      var upd={x:[t.x],y:[t.y],z:[t.z]};
+      if(t.type==='mesh3d'){upd.intensity=[t.intensity];}
+      else if(t.marker&&typeof t.marker.color==='object'){upd['marker.color']=[t.marker.color];}
+      if(t.text){upd.text=[t.text];}
+      return upd;
     });
-  });}
+    pick.addEventListener('change',function(){
+      var item=data.items[+pick.value];
+      if(item===null){first.forEach(function(upd,k){Plotly.restyle(gd,upd,[k]);});return;}
+      item.forEach(function(t,k){
+        var xyz=facefitXYZ(t.xyz), upd={x:[xyz[0]],y:[xyz[1]],z:[xyz[2]]};
+        if(t.c){var c=facefitColour(t.c,data.nan);
+          if(gd.data[k].type==='mesh3d'){upd.intensity=[c];}else{upd['marker.color']=[c];}}
+        if(t.t){upd.text=[t.t];}
+        Plotly.restyle(gd,upd,[k]);
+      });
+    });
+  }
   if(data.scenes.length>1){
     var syncing=false;
     gd.on('plotly_relayout',function(ev){

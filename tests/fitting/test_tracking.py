@@ -186,7 +186,9 @@ def test_multilinear_model(model):
     pose = Similarity.from_rotvec(1.05, [0.0, 0.25, 0.1], [5.0, 0.0, 20.0])
     target = fixed.instance(None, coefficients[3])
     scan = Scan.from_arrays(pose.apply(target))  # cloud of the model's own vertices
-    result = track(fixed, [scan], landmarks=[pose.apply(target[ml.landmarks["ibug68"]])])
+    # a scale ≠ 1 (frames in unknown units) is estimated only when asked for
+    result = track(fixed, [scan], landmarks=[pose.apply(target[ml.landmarks["ibug68"]])],
+                   fit_scale=True)
     fit = result.frames[0]
     assert result.expression_names == ml.expression_names
     # Unbounded Gaussian-prior ψ (1e-2 prior weight): truth is reproduced to ~1e-2 of the

@@ -25,6 +25,11 @@ from facefit.geometry.scan import triangle_areas
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
+#: Model regions that never get data correspondences by default: a scan shows eyeballs,
+#: teeth or nothing where a model has cavities, so matching them only drags the fit.
+DEFAULT_EXCLUDED_REGIONS = (
+    "eye_cavities", "mouth_interior", "teeth", "eyelashes", "eye_overlays")
+
 
 def candidate_mask(model: FaceModel, exclude_regions: Sequence[str]) -> np.ndarray:
     """``(N,)`` bool: model vertices allowed to have data (not in ``exclude_regions``)."""

@@ -28,6 +28,7 @@ from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import (
+    DEFAULT_EXCLUDED_REGIONS,
     Correspondences,
     CoverageSamples,
     candidate_mask,
@@ -37,7 +38,8 @@ from facefit.fitting.correspondences import (
     mean_vertex_area,
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
-from facefit.fitting.initialization import automatic_pose, landmark_pose
+from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
+from facefit.fitting.initialization import automatic_pose, automatic_poses, landmark_pose
 from facefit.fitting.joint import JointPriors, ScanData, joint_step, normal_offset_step
 from facefit.fitting.metrics import (
     distance_summary,
@@ -65,11 +67,6 @@ from facefit.models.base import FaceModel
 
 log = logging.getLogger(__name__)
 
-#: Model regions that never get data correspondences by default: a scan shows eyeballs,
-#: teeth or nothing where a model has cavities, so matching them only drags the fit.
-DEFAULT_EXCLUDED_REGIONS = (
-    "eye_cavities", "mouth_interior", "teeth", "eyelashes", "eye_overlays")
-
 ProgressCallback = Callable[[str, int, int], None]
 
 #: How far the fit may move a scan's pose scale from its initial alignment (a factor).
@@ -81,6 +78,9 @@ SCALE_FREEDOM = 1.25
 #: example faces end pass 1 at 80–86 % and 0.34–0.65 mm, a 300 mm slab at 26 % and 2.4 mm.
 MIN_OVERLAP = 0.5
 MAX_PASS1_MEDIAN_MM = 2.0
+
+#: Iterations of the pose-and-expression fit that judges each automatic-alignment candidate.
+START_ITERATIONS = 10
 
 #: A scan whose pass-1 median distance exceeds this multiple of the others' is re-aligned.
 STRAGGLER_FACTOR = 1.4
@@ -268,6 +268,17 @@ def _scan_landmarks(scan: Scan, landmarks) -> np.ndarray:
     if isinstance(landmarks, (str, PathLike)):
         return read_landmarks(landmarks) * scan.to_mm
     return np.asarray(landmarks, dtype=np.float64) * scan.to_mm
+
+
+def _automatic_start(model: FaceModel, scan: Scan, index: ClosestPoints, name: str,
+                     options: PersonalizeOptions) -> Similarity:
+    """Pose of a scan without landmarks: the alignment's candidates, judged by a fit of the
+    model's pose and expression to the scan (:func:`best_start`)."""
+    starts = automatic_poses(model, scan, index, name, with_scale=options.fit_scale)
+    fitter = FrameFitter(model, FrameSettings(
+        exclude_regions=options.exclude_regions, frozen_expressions=options.frozen_expressions,
+        expression_sparsity=options.expression_sparsity, fit_scale=options.fit_scale))
+    return best_start(fitter, index, scan, starts, iterations=START_ITERATIONS).pose
 
 
 def _neutral_index(neutral, scans: list[Scan], names: list[str]) -> int | None:
@@ -690,8 +701,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
             lm_points[k], lm_ids[k] = _landmark_pairs(model, points)
             poses[k] = landmark_pose(model, points, with_scale=opts.fit_scale)
         else:
-            poses[k] = automatic_pose(model, scan, indices[k], names[k],
-                                      with_scale=opts.fit_scale)
+            poses[k] = _automatic_start(model, scan, indices[k], names[k], opts)
     neutral_index = _neutral_index(neutral, loaded, names)
     # the fit may correct the initial scale, not shrink the model onto a patch of the scan
     states = [_ScanState(names[k], loaded[k], indices[k], poses[k], lm_points[k], lm_ids[k],

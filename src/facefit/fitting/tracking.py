@@ -24,17 +24,15 @@ from os import PathLike
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.spatial.transform import Rotation
 
 from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FacefitError, FittingError, InvalidInputError
-from facefit.fitting.correspondences import candidate_mask, find_correspondences
-from facefit.fitting.initialization import automatic_pose, landmark_pose
+from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
+from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
+from facefit.fitting.initialization import automatic_poses, landmark_pose
 from facefit.fitting.metrics import distance_summary, fit_to_scan_distances
-from facefit.fitting.personalize import DEFAULT_EXCLUDED_REGIONS
-from facefit.fitting.solver import solve_bounded_quadratic
+from facefit.fitting.priors import DEFAULT_FROZEN_EXPRESSIONS
 from facefit.geometry.alignment import (
     landmark_rows,
     read_landmarks,
@@ -50,6 +48,12 @@ log = logging.getLogger(__name__)
 #: and this fraction of the face's data vertices found the frame; faces fit at 0.3–0.5 mm.
 MAX_MEDIAN_MM = 3.0
 MIN_ACCEPTED = 0.3
+
+#: A fit beyond these is kept but flagged (warning, ``warnings`` in the report): a frame of
+#: the person fits at 0.05–0.3 mm on 80–90 % of the face subset; a wrong orientation or
+#: another person at 1.2 mm or more.
+PLAUSIBLE_MEDIAN_MM = 0.8
+PLAUSIBLE_ACCEPTED = 0.6
 
 SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".xyz")
 
@@ -80,6 +84,15 @@ class TrackOptions(KeywordOptions):
         alignment.
     exclude_regions : tuple of str
         Model regions without data.
+    expression_sparsity : float
+        ``ℓ`` of the L1 prior ``ℓ Σ_j ψ_j`` on blendshape weights, per data vertex: a unit
+        is used only where it explains enough of the frame (see
+        :mod:`facefit.fitting.priors`).
+    frozen_expressions : tuple of str
+        Units held at 0 (fnmatch patterns); by default gaze, which moves no skin.
+    fit_scale : bool
+        Estimate a scale besides the rigid pose (frames in unknown units); by default the
+        pose is rigid in millimetres and the model's identity carries the size.
     """
 
     iterations: int = 4
@@ -91,6 +104,18 @@ class TrackOptions(KeywordOptions):
     max_angle_deg: float = 60.0
     warm_start_max_median: float = 2.0
     exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
+    expression_sparsity: float = 1.0
+    frozen_expressions: tuple[str, ...] = DEFAULT_FROZEN_EXPRESSIONS
+    fit_scale: bool = False
+
+    def frame_settings(self) -> FrameSettings:
+        return FrameSettings(
+            max_vertices=self.max_vertices, max_distance=self.max_distance,
+            max_angle_deg=self.max_angle_deg, exclude_regions=self.exclude_regions,
+            expression_prior_weight=self.expression_prior_weight,
+            expression_sparsity=self.expression_sparsity,
+            frozen_expressions=self.frozen_expressions,
+            temporal_weight=self.temporal_weight, fit_scale=self.fit_scale)
 
 
 
@@ -112,6 +137,8 @@ class FrameFit:
         ``fit_to_scan``: distance statistics (mm) over the face vertices that carry the
         data term; ``reinitialised``: whether the frame was aligned afresh instead of
         warm-started; ``seconds``: time for the frame, loading included.
+    warnings : list of str
+        Why the fit looks implausible, if it does (it is kept all the same).
     """
 
     name: str
@@ -120,6 +147,7 @@ class FrameFit:
     expression: np.ndarray
     vertices: np.ndarray
     metrics: dict
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     def vertices_in_scan_units(self) -> np.ndarray:
         """The fitted mesh ``(N, 3)`` in the frame's own frame and file units."""
@@ -135,6 +163,7 @@ class TrackingResult:
     faces: np.ndarray
     options: TrackOptions
     seconds: float
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def expressions(self) -> np.ndarray:
@@ -167,128 +196,6 @@ def expand_frames(items: Sequence[str | PathLike]) -> list[Path]:
                 raise FacefitError(f"{item}: no such file, folder or matching pattern")
             paths.extend(matches)
     return paths
-
-
-def _data_subset(model: FaceModel, candidates: np.ndarray, max_vertices: int) -> np.ndarray:
-    """An even subset of the unmasked face vertices for the data term."""
-    pool = candidates.copy()
-    if "face" in model.regions:
-        face = np.zeros_like(pool)
-        face[model.regions["face"]] = True
-        if np.count_nonzero(pool & face) >= 100:
-            pool &= face
-    ids = np.flatnonzero(pool)
-    if len(ids) > max_vertices:
-        ids = ids[np.linspace(0, len(ids) - 1, max_vertices).round().astype(np.int64)]
-    return ids
-
-
-class _FrameTracker:
-    """Fixed data of a tracking run: the identity part, the expression Jacobian, priors.
-
-    Only an even subset of the face vertices carries data; their normals come from the
-    one-ring triangles through a precomputed sparse incidence matrix, so a step never
-    touches the rest of the mesh.
-    """
-
-    def __init__(self, model: FaceModel, options: TrackOptions):
-        self.model = model
-        self.options = options
-        neutral = model.expression_vector()
-        self.jacobian = model.expression_jacobian(model.identity, neutral)  # (N, 3, n_ex)
-        # ψ enters linearly for a fixed identity: m(ψ) = base + J ψ, exactly
-        self.base = model.instance(model.identity, neutral) - self.jacobian @ neutral
-        self.candidates = candidate_mask(model, options.exclude_regions)
-        self.subset = _data_subset(model, self.candidates, options.max_vertices)
-        self.sub_base = self.base[self.subset]
-        self.sub_jacobian = self.jacobian[self.subset]
-        self.sub_candidates = np.ones(len(self.subset), dtype=bool)
-        prior = model.expression_prior
-        self.precision = options.expression_prior_weight * 1e-2 * (
-            1.0 + np.where(np.isfinite(prior.sigma), 1.0 / prior.sigma**2, 0.0))
-        self.lower, self.upper = prior.lower, prior.upper
-        # triangles around the subset, in local vertex numbering, and their incidence
-        member = np.zeros(model.n_vertices, dtype=bool)
-        member[self.subset] = True
-        ring = model.faces[member[model.faces].any(axis=1)]
-        ring_vertices, local = np.unique(ring, return_inverse=True)
-        self.ring_faces = local.reshape(-1, 3)
-        self.ring_base = self.base[ring_vertices]
-        self.ring_jacobian = self.jacobian[ring_vertices]
-        position = np.full(model.n_vertices, -1)
-        position[self.subset] = np.arange(len(self.subset))
-        rows = position[ring].ravel()
-        cols = np.repeat(np.arange(len(ring)), 3)
-        keep = rows >= 0
-        self.incidence = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])),
-                                       shape=(len(self.subset), len(ring)))
-
-    def instance(self, psi: np.ndarray) -> np.ndarray:
-        return self.base + self.jacobian @ psi
-
-    def subset_normals(self, psi: np.ndarray) -> np.ndarray:
-        """Area-weighted unit normals ``(S, 3)`` of the data subset for expression ``psi``."""
-        v = self.ring_base + self.ring_jacobian @ psi
-        f = self.ring_faces
-        cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        n = self.incidence @ cross
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-
-    def fit(self, index: ClosestPoints, scan: Scan, pose: Similarity, psi: np.ndarray,
-            previous: np.ndarray | None, iterations: int):
-        """Joint Gauss–Newton on (pose increment, ψ), point-to-plane, bounded ψ.
-
-        Each iteration linearises ``P(m(ψ))`` around the current pose with a small
-        similarity ``U(y) = (1 + σ) R(ω)(y − c) + c + τ`` about the centroid ``c`` of the
-        matched points and solves for ``(ω, τ, σ, ψ)`` at once; alternating ψ and pose
-        steps converge far more slowly along a moving face.
-
-        Returns ``(pose, psi, median distance (mm), accepted fraction of the data subset)``;
-        the median is ``inf`` when this start does not overlap the frame.
-        """
-        o = self.options
-        k = self.sub_jacobian.shape[2]
-        median, accepted = np.inf, 0.0
-        prior = np.r_[np.full(7, 1e-6), self.precision]
-        lower = np.r_[np.full(7, -np.inf), self.lower]
-        upper = np.r_[np.full(7, np.inf), self.upper]
-        for it in range(iterations):
-            normals = self.subset_normals(psi)
-            points = self.sub_base + self.sub_jacobian @ psi
-            max_distance = o.max_distance[0] * (o.max_distance[1] / o.max_distance[0]) ** (
-                it / max(iterations - 1, 1))
-            corr = find_correspondences(points, normals, pose, index,
-                                        candidates=self.sub_candidates,
-                                        max_distance=max_distance,
-                                        max_angle_deg=o.max_angle_deg,
-                                        unsigned_normals=scan.is_point_cloud)
-            ok = corr.weights > 0
-            if corr.n_accepted < 20:  # this start does not overlap the frame
-                return pose, psi, np.inf, 0.0
-            median = float(np.median(corr.distance[ok]))
-            accepted = corr.n_accepted / len(self.subset)
-            rotation, scale = pose.rotation, pose.scale
-            moved = pose.apply(points[ok])
-            n = normals[ok] @ rotation.T
-            centre = moved.mean(axis=0)
-            offset = moved - centre
-            rows = np.concatenate([
-                np.cross(offset, n), n, np.einsum("ij,ij->i", n, offset)[:, None],
-                scale * np.einsum("ic,cd,idk->ik", n, rotation, self.sub_jacobian[ok])], axis=1)
-            rhs = np.einsum("ij,ij->i", n, corr.scan_targets[ok]
-                            - (scale * self.sub_base[ok] @ rotation.T + pose.translation))
-            hessian = rows.T @ rows
-            gradient = rows.T @ rhs
-            hessian[np.diag_indices_from(hessian)] += prior
-            if previous is not None and o.temporal_weight > 0:
-                hessian[7 + np.arange(k), 7 + np.arange(k)] += o.temporal_weight
-                gradient[7:] += o.temporal_weight * previous
-            step = solve_bounded_quadratic(hessian, gradient, lower, upper)
-            psi = step[7:]
-            spin = Rotation.from_rotvec(step[:3]).as_matrix()
-            grow = float(np.exp(step[6]))  # = 1 + σ to first order, never negative
-            pose = Similarity(grow, spin, centre + step[3:6] - grow * spin @ centre).compose(pose)
-        return pose, psi, median, accepted
 
 
 def _landmarks_for(landmarks, k: int):
@@ -340,62 +247,75 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
     if landmarks is not None and len(landmarks) != len(sources):
         raise InvalidInputError(f"got {len(landmarks)} landmark entries for {len(sources)} "
                                 f"frames; give one per frame")
-    tracker = _FrameTracker(model, opts)
+    fitter = FrameFitter(model, opts.frame_settings())
     t_start = time.perf_counter()
     fits: list[FrameFit] = []
+    warnings: list[str] = []
     pose: Similarity | None = None
     psi = model.expression_vector()
     for k, source in enumerate(sources):
         t0 = time.perf_counter()
         scan = source if isinstance(source, Scan) else load_scan(source, units=units)
         name = scan.path.stem if scan.path is not None else f"frame{k:05d}"
+        where = scan.path or name
         index = ClosestPoints.from_scan(scan)
-        previous = psi if fits else None
-        reinitialised = False
-        median = np.inf
         frame_landmarks = _landmarks_for(landmarks, k)
-        accepted = 0.0
+        result = None
         if pose is not None and frame_landmarks is None:
-            pose_w, psi_w, median, accepted = tracker.fit(index, scan, pose, psi, previous,
-                                                          opts.iterations)
+            result = fitter.fit(index, scan, pose, psi, psi, opts.iterations)
         # a warm start must fit well on most of the face, else the frame starts afresh
-        if (pose is None or frame_landmarks is not None or median > opts.warm_start_max_median
-                or accepted < 0.5):
-            reinitialised = True
-            start = _initial_frame_pose(model, scan, frame_landmarks, index)
+        reinitialised = result is None or not _plausible(result, opts.warm_start_max_median)
+        if reinitialised:
+            starts = _initial_frame_poses(model, scan, frame_landmarks, index, opts.fit_scale)
             # a fresh start is a new take: no temporal pull towards the previous frame
-            pose_w, psi_w, median, accepted = tracker.fit(
-                index, scan, start, model.expression_vector(), None,
-                opts.initial_iterations)
-        if not (median <= MAX_MEDIAN_MM and accepted >= MIN_ACCEPTED):
+            fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations)
+            if result is None or fresh.score < result.score:
+                result = fresh
+        if not (result.median <= MAX_MEDIAN_MM and result.accepted >= MIN_ACCEPTED):
             raise FittingError(
-                f"{scan.path or name}: the model does not fit this frame (median distance "
-                f"{median:.2f} mm, {accepted:.0%} of the face matched; need ≤ {MAX_MEDIAN_MM} "
-                f"mm and ≥ {MIN_ACCEPTED:.0%}); is it a face, in the given units?")
-        pose, psi = pose_w, psi_w
-        vertices = tracker.instance(psi)
+                f"{where}: the model does not fit this frame (median distance "
+                f"{result.median:.2f} mm, {result.accepted:.0%} of the face matched; need ≤ "
+                f"{MAX_MEDIAN_MM} mm and ≥ {MIN_ACCEPTED:.0%}); is it a face, in the given "
+                f"units?")
+        frame_warnings = []
+        if not _plausible(result, PLAUSIBLE_MEDIAN_MM):
+            frame_warnings.append(
+                f"{where}: implausible fit (median distance {result.median:.2f} mm, "
+                f"{result.accepted:.0%} of the face matched; a good fit is under "
+                f"{PLAUSIBLE_MEDIAN_MM} mm on ≥ {PLAUSIBLE_ACCEPTED:.0%}); check the frame")
+            for message in frame_warnings:
+                log.warning("%s", message)
+        warnings.extend(frame_warnings)
+        pose, psi = result.pose, result.expression
+        vertices = fitter.instance(psi)
         # on the data subset: the summary of what was fitted, at a quarter of the queries
-        errors = fit_to_scan_distances(index, pose.apply(vertices[tracker.subset]),
-                                       tracker.sub_candidates)
+        errors = fit_to_scan_distances(index, pose.apply(vertices[fitter.subset]),
+                                       fitter.sub_candidates)
         fits.append(FrameFit(name, scan, pose, psi.copy(), vertices, {
             "fit_to_scan": distance_summary(errors), "reinitialised": reinitialised,
-            "seconds": time.perf_counter() - t0}))
-        log.debug("%s: median %.3f mm (%s)", name, median,
+            "seconds": time.perf_counter() - t0}, frame_warnings))
+        log.debug("%s: median %.3f mm (%s)", name, result.median,
                   "re-initialised" if reinitialised else "warm start")
         if progress:
             progress("tracking", k + 1, len(sources))
     return TrackingResult(fits, list(model.expression_names), model.faces, opts,
-                          time.perf_counter() - t_start)
+                          time.perf_counter() - t_start, warnings)
 
 
-def _initial_frame_pose(model: FaceModel, scan: Scan, landmarks,
-                        index: ClosestPoints) -> Similarity:
+def _plausible(result, max_median: float) -> bool:
+    return result.median <= max_median and result.accepted >= PLAUSIBLE_ACCEPTED
+
+
+def _initial_frame_poses(model: FaceModel, scan: Scan, landmarks, index: ClosestPoints,
+                         with_scale: bool) -> list[Similarity]:
+    """Candidate starts of a frame: from its landmarks, else the automatic alignment's."""
     if landmarks is not None:
         if "ibug68" not in model.landmarks:
             raise InvalidInputError(f"landmarks given but model {model.name!r} has no 'ibug68'")
         landmark_rows(len(landmarks))
-        return landmark_pose(model, landmarks * scan.to_mm)
-    return automatic_pose(model, scan, index, str(scan.path or "frame"))
+        return [landmark_pose(model, landmarks * scan.to_mm, with_scale=with_scale)]
+    return automatic_poses(model, scan, index, str(scan.path or "frame"),
+                           with_scale=with_scale)
 
 
 POSE_COLUMNS = ("scale", "rotvec_x", "rotvec_y", "rotvec_z",

@@ -1,0 +1,260 @@
+"""Pose and expression of one scan or frame with the identity fixed.
+
+:class:`FrameFitter` holds what does not change from frame to frame (the identity part of
+the instance, the expression Jacobian, the priors, an even subset of the face vertices that
+carries the data) and fits a frame by joint point-to-plane Gauss–Newton in the rigid pose
+and the expression weights, under the bounds and the semantic priors of
+:mod:`facefit.fitting.priors`. Tracking uses it for every frame; the automatic alignment
+uses it to judge its candidate poses (:func:`best_start`), since a real fit tells a face
+from the same face upside down far better than the search's own score.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
+
+from facefit.fitting.correspondences import candidate_mask, find_correspondences
+from facefit.fitting.priors import (
+    exclusive_pairs,
+    exclusive_pins,
+    expression_precision,
+    expression_sparsity,
+    frozen_mask,
+)
+from facefit.fitting.solver import solve_bounded_quadratic
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.scan import Scan
+from facefit.geometry.transforms import Similarity
+from facefit.models.base import FaceModel
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameSettings:
+    """What :class:`FrameFitter` needs of the tracking options.
+
+    Attributes
+    ----------
+    max_vertices : int
+        Model vertices carrying the data term (an even subset of the unmasked face).
+    max_distance : (float, float)
+        Correspondence threshold (mm) at the first and the last iteration of a fit.
+    max_angle_deg : float
+        Largest accepted angle between model and scan normals.
+    exclude_regions : tuple of str
+        Model regions without data.
+    expression_prior_weight : float
+        Weight of the Gaussian prior on ψ (see :func:`expression_precision`).
+    expression_sparsity : float
+        ``ℓ`` of the L1 prior, per data vertex of the subset.
+    frozen_expressions : tuple of str
+        Units held at 0 (fnmatch patterns).
+    temporal_weight : float
+        Weight of ``‖ψ − ψ_previous‖²``.
+    fit_scale : bool
+        Estimate a scale besides the rigid pose.
+    """
+
+    max_vertices: int = 4000
+    max_distance: tuple[float, float] = (20.0, 6.0)
+    max_angle_deg: float = 60.0
+    exclude_regions: tuple[str, ...] = ()
+    expression_prior_weight: float = 1.0
+    expression_sparsity: float = 1.0
+    frozen_expressions: tuple[str, ...] = ()
+    temporal_weight: float = 0.0
+    fit_scale: bool = False
+
+
+@dataclasses.dataclass
+class FrameResult:
+    """Outcome of :meth:`FrameFitter.fit`.
+
+    Attributes
+    ----------
+    pose : Similarity
+        Model frame → frame (mm).
+    expression : (n_ex,)
+    median : float
+        Median distance (mm) of the accepted pairs at the last iteration; ``inf`` when the
+        start does not overlap the frame.
+    accepted : float
+        Fraction of the data subset with an accepted pair.
+    """
+
+    pose: Similarity
+    expression: np.ndarray
+    median: float
+    accepted: float
+
+    @property
+    def score(self) -> float:
+        """Lower is better: the median distance, inflated where little of the face matched."""
+        return self.median / max(self.accepted, 1e-6) ** 2
+
+
+def data_subset(model: FaceModel, candidates: np.ndarray, max_vertices: int) -> np.ndarray:
+    """An even subset ``(S,)`` of the unmasked face vertices for the data term."""
+    pool = candidates.copy()
+    if "face" in model.regions:
+        face = np.zeros_like(pool)
+        face[model.regions["face"]] = True
+        if np.count_nonzero(pool & face) >= 100:
+            pool &= face
+    ids = np.flatnonzero(pool)
+    if len(ids) > max_vertices:
+        ids = ids[np.linspace(0, len(ids) - 1, max_vertices).round().astype(np.int64)]
+    return ids
+
+
+class FrameFitter:
+    """Fixed data of fitting frames with one identity: instance part, Jacobian, priors.
+
+    Only an even subset of the face vertices carries data; their normals come from the
+    one-ring triangles through a precomputed sparse incidence matrix, so a step never
+    touches the rest of the mesh.
+    """
+
+    def __init__(self, model: FaceModel, settings: FrameSettings):
+        self.model = model
+        self.settings = settings
+        neutral = model.expression_vector()
+        self.jacobian = model.expression_jacobian(model.identity, neutral)  # (N, 3, n_ex)
+        # ψ enters linearly for a fixed identity: m(ψ) = base + J ψ, exactly
+        self.base = model.instance(model.identity, neutral) - self.jacobian @ neutral
+        self.candidates = candidate_mask(model, settings.exclude_regions)
+        self.subset = data_subset(model, self.candidates, settings.max_vertices)
+        self.sub_base = self.base[self.subset]
+        self.sub_jacobian = self.jacobian[self.subset]
+        self.sub_candidates = np.ones(len(self.subset), dtype=bool)
+        self.precision = expression_precision(model, settings.expression_prior_weight)
+        self.sparsity = expression_sparsity(model, settings.expression_sparsity)
+        prior = model.expression_prior
+        self.lower, self.upper = prior.lower.copy(), prior.upper.copy()
+        frozen = frozen_mask(model.expression_names, settings.frozen_expressions)
+        self.lower[frozen] = self.upper[frozen] = 0.0
+        self.pairs = exclusive_pairs(model.expression_names)
+        # triangles around the subset, in local vertex numbering, and their incidence
+        member = np.zeros(model.n_vertices, dtype=bool)
+        member[self.subset] = True
+        ring = model.faces[member[model.faces].any(axis=1)]
+        ring_vertices, local = np.unique(ring, return_inverse=True)
+        self.ring_faces = local.reshape(-1, 3)
+        self.ring_base = self.base[ring_vertices]
+        self.ring_jacobian = self.jacobian[ring_vertices]
+        position = np.full(model.n_vertices, -1)
+        position[self.subset] = np.arange(len(self.subset))
+        rows = position[ring].ravel()
+        cols = np.repeat(np.arange(len(ring)), 3)
+        keep = rows >= 0
+        self.incidence = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])),
+                                       shape=(len(self.subset), len(ring)))
+
+    def instance(self, psi: np.ndarray) -> np.ndarray:
+        """The instance ``(N, 3)`` (model frame, mm) for expression weights ``psi``."""
+        return self.base + self.jacobian @ psi
+
+    def subset_normals(self, psi: np.ndarray) -> np.ndarray:
+        """Area-weighted unit normals ``(S, 3)`` of the data subset for expression ``psi``."""
+        v = self.ring_base + self.ring_jacobian @ psi
+        f = self.ring_faces
+        n = self.incidence @ np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def fit(self, index: ClosestPoints, scan: Scan, pose: Similarity, psi: np.ndarray,
+            previous: np.ndarray | None, iterations: int) -> FrameResult:
+        """Joint Gauss–Newton on (pose increment, ψ), point-to-plane, bounded ψ.
+
+        Each iteration linearises ``P(m(ψ))`` around the current pose with a small motion
+        ``U(y) = (1 + σ) R(ω)(y − c) + c + τ`` about the centroid ``c`` of the matched
+        points (``σ = 0`` unless ``fit_scale``) and solves for ``(ω, τ, [σ,] ψ)`` at once;
+        alternating ψ and pose steps converge far more slowly along a moving face. Of an
+        exclusive pair active on both sides after a step, the weaker is pinned to 0 for the
+        following steps.
+        """
+        s = self.settings
+        k = self.sub_jacobian.shape[2]
+        q = 7 if s.fit_scale else 6
+        median, accepted = np.inf, 0.0
+        prior = np.r_[np.full(q, 1e-6), self.precision]
+        linear = np.r_[np.zeros(q), 0.5 * self.sparsity]
+        lower = np.r_[np.full(q, -np.inf), self.lower]
+        upper = np.r_[np.full(q, np.inf), self.upper]
+        psi = np.clip(psi, self.lower, self.upper)
+        for it in range(iterations):
+            normals = self.subset_normals(psi)
+            points = self.sub_base + self.sub_jacobian @ psi
+            max_distance = s.max_distance[0] * (s.max_distance[1] / s.max_distance[0]) ** (
+                it / max(iterations - 1, 1))
+            corr = find_correspondences(points, normals, pose, index,
+                                        candidates=self.sub_candidates,
+                                        max_distance=max_distance,
+                                        max_angle_deg=s.max_angle_deg,
+                                        unsigned_normals=scan.is_point_cloud)
+            ok = corr.weights > 0
+            if corr.n_accepted < 20:  # this start does not overlap the frame
+                return FrameResult(pose, psi, np.inf, 0.0)
+            median = float(np.median(corr.distance[ok]))
+            accepted = corr.n_accepted / len(self.subset)
+            rotation, scale = pose.rotation, pose.scale
+            moved = pose.apply(points[ok])
+            n = corr.normals[ok] @ rotation.T      # scan normals, scan frame
+            centre = moved.mean(axis=0)
+            offset = moved - centre
+            columns = [np.cross(offset, n), n]
+            if s.fit_scale:
+                columns.append(np.einsum("ij,ij->i", n, offset)[:, None])
+            columns.append(scale * np.einsum("ic,cd,idk->ik", n, rotation,
+                                             self.sub_jacobian[ok]))
+            rows = np.concatenate(columns, axis=1)
+            rhs = np.einsum("ij,ij->i", n, corr.scan_targets[ok]
+                            - (scale * self.sub_base[ok] @ rotation.T + pose.translation))
+            hessian = rows.T @ rows
+            gradient = rows.T @ rhs - linear
+            hessian[np.diag_indices_from(hessian)] += prior
+            if previous is not None and s.temporal_weight > 0:
+                hessian[q + np.arange(k), q + np.arange(k)] += s.temporal_weight
+                gradient[q:] += s.temporal_weight * previous
+            pinned = exclusive_pins(psi[None], self.pairs)[0]
+            step_upper = upper.copy()
+            step_upper[q:][pinned] = 0.0
+            step = solve_bounded_quadratic(hessian, gradient, lower,
+                                           np.maximum(step_upper, lower))
+            psi = step[q:]
+            spin = Rotation.from_rotvec(step[:3]).as_matrix()
+            grow = float(np.exp(step[6])) if s.fit_scale else 1.0
+            pose = Similarity(grow, spin, centre + step[3:6] - grow * spin @ centre).compose(pose)
+        return FrameResult(pose, psi, median, accepted)
+
+
+#: Iterations every candidate start gets before the best few are fitted to the end.
+SCREEN_ITERATIONS = 4
+#: Candidates fitted to the end after the screening.
+FINALISTS = 2
+
+
+def best_start(fitter: FrameFitter, index: ClosestPoints, scan: Scan,
+               starts: Sequence[Similarity], *, iterations: int) -> FrameResult:
+    """Fit from every candidate start and keep the best (:attr:`FrameResult.score`).
+
+    Every start gets a short fit (:data:`SCREEN_ITERATIONS`); the best
+    :data:`FINALISTS` continue to ``iterations``. Raises nothing: a start that does not
+    overlap the frame scores ``inf``.
+    """
+    neutral = fitter.model.expression_vector()
+    screen = min(SCREEN_ITERATIONS, iterations)
+    results = [fitter.fit(index, scan, start, neutral, None, screen) for start in starts]
+    order = np.argsort([r.score for r in results])[:FINALISTS]
+    log.debug("candidate starts: scores %s", np.round([r.score for r in results], 3))
+    rest = iterations - screen
+    finals = [results[i] if rest <= 0 or not np.isfinite(results[i].median) else
+              fitter.fit(index, scan, results[i].pose, results[i].expression, None, rest)
+              for i in order]
+    return min(finals, key=lambda r: r.score)

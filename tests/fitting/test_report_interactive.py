@@ -159,3 +159,14 @@ def test_attach_landmarks_in_mm_and_ibug_order(tmp_path):
     assert np.isnan(fits[0].landmarks[:17]).all()  # the jaw line is not in the file
     np.testing.assert_allclose(fits[1].landmarks, full)
     assert not hasattr(fits[2], "landmarks")
+
+
+def test_tracking_view_greys_vertices_outside_the_fit(tmp_path):
+    fits, faces = frame_fits(2)
+    result = TrackingResult(fits, ["jawOpen", "smile", "blink"], faces, TrackOptions(), 1.0)
+    mask = np.ones(len(fits[0].vertices), dtype=bool)
+    mask[:100] = False
+    result.candidates = mask  # what the tracker fits; masked regions carry no data
+    page = write_tracking_report(result, tmp_path).read_text(encoding="utf-8")
+    colour = decode(viewer_data(page)["items"][1][0]["c"])
+    assert np.isnan(colour[:100]).all() and np.isfinite(colour[100:]).mean() > 0.9

@@ -663,12 +663,17 @@ def _tracking_viewer(result, vmax_mm: float) -> str:
     from facefit.geometry.closest import ClosestPoints
 
     faces = result.faces
+    # model vertices that take part in the fit (masked regions drawn grey), when the result
+    # says which; otherwise every vertex is measured
+    n = len(result.frames[0].vertices)
+    mask = getattr(result, "candidates", None)
+    mask = (np.asarray(mask, dtype=bool) if mask is not None and np.shape(mask) == (n,)
+            else np.ones(n, dtype=bool))
     items = []
     for k in _view_frames(result):
         fit = result.frames[k]
         in_scan = fit.pose.apply(fit.vertices)
-        errors = fit_to_scan_distances(ClosestPoints.from_scan(fit.scan), in_scan,
-                                       np.ones(len(in_scan), dtype=bool))
+        errors = fit_to_scan_distances(ClosestPoints.from_scan(fit.scan), in_scan, mask)
         points = fit.scan.vertices[_sample(fit.scan.n_vertices, VIEW_POINTS)]
         point_errors = _points_to_fit(points, in_scan, faces)
         rms = fit.metrics.get("fit_to_scan", {}).get("rms", float("nan"))

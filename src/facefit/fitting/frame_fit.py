@@ -125,6 +125,7 @@ class FrameFitter:
     def __init__(self, model: FaceModel, settings: FrameSettings):
         self.model = model
         self.settings = settings
+        self._sparser: dict[int, FrameFitter] = {}
         neutral = model.expression_vector()
         self.jacobian = model.expression_jacobian(model.identity, neutral)  # (N, 3, n_ex)
         # ψ enters linearly for a fixed identity: m(ψ) = base + J ψ, exactly
@@ -156,6 +157,15 @@ class FrameFitter:
         keep = rows >= 0
         self.incidence = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])),
                                        shape=(len(self.subset), len(ring)))
+
+    def sparser(self, max_vertices: int) -> FrameFitter:
+        """The same fitter on a sparser data subset (cheap screening of many starts)."""
+        if max_vertices >= len(self.subset):
+            return self
+        if max_vertices not in self._sparser:
+            self._sparser[max_vertices] = FrameFitter(
+                self.model, dataclasses.replace(self.settings, max_vertices=max_vertices))
+        return self._sparser[max_vertices]
 
     def instance(self, psi: np.ndarray) -> np.ndarray:
         """The instance ``(N, 3)`` (model frame, mm) for expression weights ``psi``."""
@@ -234,27 +244,30 @@ class FrameFitter:
         return FrameResult(pose, psi, median, accepted)
 
 
-#: Iterations every candidate start gets before the best few are fitted to the end.
-SCREEN_ITERATIONS = 4
+#: Iterations and data vertices of the short fit every candidate start gets first.
+SCREEN_ITERATIONS = 6
+SCREEN_VERTICES = 800
 #: Candidates fitted to the end after the screening.
-FINALISTS = 2
+FINALISTS = 3
 
 
 def best_start(fitter: FrameFitter, index: ClosestPoints, scan: Scan,
                starts: Sequence[Similarity], *, iterations: int) -> FrameResult:
     """Fit from every candidate start and keep the best (:attr:`FrameResult.score`).
 
-    Every start gets a short fit (:data:`SCREEN_ITERATIONS`); the best
-    :data:`FINALISTS` continue to ``iterations``. Raises nothing: a start that does not
-    overlap the frame scores ``inf``.
+    Every start gets a short fit on a sparse subset of the face (:data:`SCREEN_VERTICES`
+    vertices, :data:`SCREEN_ITERATIONS` iterations); the best :data:`FINALISTS` are then
+    fitted with ``fitter`` for ``iterations``. Raises nothing: a start that does not overlap
+    the frame scores ``inf``.
     """
     neutral = fitter.model.expression_vector()
-    screen = min(SCREEN_ITERATIONS, iterations)
-    results = [fitter.fit(index, scan, start, neutral, None, screen) for start in starts]
-    order = np.argsort([r.score for r in results])[:FINALISTS]
+    screener = fitter.sparser(SCREEN_VERTICES)
+    results = [screener.fit(index, scan, start, neutral, None, SCREEN_ITERATIONS)
+               for start in starts]
     log.debug("candidate starts: scores %s", np.round([r.score for r in results], 3))
-    rest = iterations - screen
-    finals = [results[i] if rest <= 0 or not np.isfinite(results[i].median) else
-              fitter.fit(index, scan, results[i].pose, results[i].expression, None, rest)
+    order = [i for i in np.argsort([r.score for r in results])[:FINALISTS]
+             if np.isfinite(results[i].median)] or [0]
+    finals = [fitter.fit(index, scan, results[i].pose if np.isfinite(results[i].median)
+                         else starts[i], results[i].expression, None, iterations)
               for i in order]
     return min(finals, key=lambda r: r.score)

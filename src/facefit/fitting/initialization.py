@@ -67,7 +67,7 @@ def automatic_poses(model: FaceModel, scan: Scan, index: ClosestPoints, name: st
     return distinct_poses(poses + [pose.compose(turn) for pose in poses])
 
 
-def distinct_poses(poses: list[Similarity], *, degrees: float = 5.0, mm: float = 5.0
+def distinct_poses(poses: list[Similarity], *, degrees: float = 10.0, mm: float = 10.0
                    ) -> list[Similarity]:
     """``poses`` without near-duplicates (rotation within ``degrees`` and translation
     within ``mm`` of an earlier one), order kept."""

@@ -509,7 +509,8 @@ class AlignmentResult:
         Score of every hypothesis after the coarse refinement.
     refined : list of (float, Similarity)
         The ``keep_best`` finely refined hypotheses as ``(score, scan → model)``, best
-        first: a caller with a better judge (a full fit) can try each.
+        first, then the other coarsely refined ones: a caller with a better judge (a full
+        fit) can try each.
     shape_coefficients : (K,) float64 or None
         Mode coefficients fitted alongside the pose when ``model_basis`` was given.
     """
@@ -724,7 +725,8 @@ def align_automatically(
         rms=r.rms,
         inlier_fraction=r.inlier_fraction,
         candidate_scores=np.array([c[0] for c in coarse]),
-        refined=sorted(refined, key=lambda c: c[0]),
+        refined=sorted(refined, key=lambda c: c[0])
+        + [(c[0], c[1].inverse()) for c in sorted(coarse, key=lambda c: c[0])[keep_best:]],
         shape_coefficients=coefficients,
     )
 

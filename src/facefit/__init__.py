@@ -25,6 +25,7 @@ __all__ = [
     "__version__",
     "load_model",
     "personalize",
+    "personalize_many",
     "track",
 ]
 
@@ -35,6 +36,10 @@ def __getattr__(name: str):
         from facefit.fitting.personalize import personalize
 
         return personalize
+    if name == "personalize_many":  # Dask batches (facefit[batch])
+        from facefit.batch import personalize_many
+
+        return personalize_many
     if name == "track":
         from facefit.fitting.tracking import track
 

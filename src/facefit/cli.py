@@ -372,18 +372,24 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     return out_dir
 
 
+#: Options of ``facefit personalize`` that ``facefit batch`` takes once for every person.
+PersonalizeModel = Annotated[str, typer.Option(help="Built-in model name or model file.")]
+PersonalizeUnits = Annotated[str, typer.Option(help="Scan units: auto, mm, cm or m.")]
+PersonalizeSubdivide = Annotated[int, typer.Option(help="Subdivision levels for pass 2.")]
+
+
 @app.command("personalize")
 @handle_errors
 def personalize_command(
     scans: Annotated[list[Path], typer.Argument(help="Scans of one person (PLY, OBJ, STL, "
                                                      "OFF, GLB, XYZ).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")],
-    model: Annotated[str, typer.Option(help="Built-in model name or model file.")] = "default",
+    model: PersonalizeModel = "default",
     landmarks: Annotated[list[Path] | None, typer.Option(
         help="Landmark file per scan, in scan order (68 iBUG or inner 51 rows; "
              ".txt/.npy/.pp).")] = None,
-    units: Annotated[str, typer.Option(help="Scan units: auto, mm, cm or m.")] = "auto",
-    subdivide: Annotated[int, typer.Option(help="Subdivision levels for pass 2.")] = 1,
+    units: PersonalizeUnits = "auto",
+    subdivide: PersonalizeSubdivide = 1,
     overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
@@ -394,6 +400,109 @@ def personalize_command(
         raise FacefitError(f"--subdivide must be 0 or more levels, got {subdivide}")
     run_personalization(model, scans, landmarks, units, output, overwrite=overwrite,
                         started=started, subdivide=subdivide)
+
+
+class _BatchProgress:
+    """One rich progress bar over the people of a batch (done / failed / running, ETA)."""
+
+    def __init__(self):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.bar = Progress("people", BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[counts]}"), TimeElapsedColumn(),
+                            TextColumn("ETA"), TimeRemainingColumn(), console=console)
+        self.task = None
+
+    def __enter__(self):
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.bar.__exit__(*exc)
+
+    def __call__(self, counts: dict) -> None:
+        text = (f"{counts['done']} done, {counts['failed']} failed, {counts['running']} "
+                f"running, {counts['skipped']} skipped")
+        if self.task is None:
+            self.task = self.bar.add_task("people", total=counts["total"], counts=text,
+                                          completed=counts["skipped"])
+        finished = counts["done"] + counts["failed"] + counts["skipped"]
+        self.bar.update(self.task, completed=finished, counts=text)
+
+
+@app.command("batch")
+@handle_errors
+def batch_command(
+    manifest: Annotated[Path, typer.Argument(
+        help="CSV (columns person, scan, landmarks, neutral, units; one row per scan) or a "
+             "folder of person folders (scans plus optional <scan>.lmk68.txt).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")],
+    scheduler: Annotated[str, typer.Option(
+        help="'local' (a LocalCluster on this machine) or a Dask scheduler address "
+             "(tcp://host:8786), whose workers read the scans and write OUT at the same "
+             "paths.")] = "local",
+    workers: Annotated[int | None, typer.Option(
+        help="Worker processes of the local cluster (default: one per CPU).")] = None,
+    retries: Annotated[int, typer.Option(
+        help="Resubmissions of a person whose worker died.")] = 2,
+    model: PersonalizeModel = "default",
+    units: PersonalizeUnits = "auto",
+    subdivide: PersonalizeSubdivide = 1,
+    overwrite: Overwrite = False,
+    verbose: Verbose = False,
+) -> None:
+    """Personalise many people, one Dask task each; rerun to resume.
+
+    OUT/<person>/ is what facefit personalize -o writes; OUT/batch.csv and batch.json hold
+    each person's status, error, time and fit figures, OUT/index.html links the reports.
+    A finished person is skipped on rerun. Exit status 1 when any person failed.
+    """
+    from facefit.batch import BATCH_CSV, INDEX_HTML, personalize_many
+
+    started = time.perf_counter()
+    _setup_logging(verbose)
+    try:  # importing distributed sets its loggers to INFO; only its warnings show here
+        import distributed  # noqa: F401
+    except ImportError:
+        pass  # personalize_many says how to install it
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+    _choice("--units", units, SCAN_UNITS)
+    if workers is not None and workers < 1:
+        raise FacefitError(f"--workers must be 1 or more, got {workers}")
+    if retries < 0:
+        raise FacefitError(f"--retries must be 0 or more, got {retries}")
+    if subdivide < 0:
+        raise FacefitError(f"--subdivide must be 0 or more levels, got {subdivide}")
+    _check_model_argument(model)
+    try:
+        with _BatchProgress() as progress:
+            rows = personalize_many(manifest, output, scheduler, model=model, units=units,
+                                    workers=workers, retries=retries, overwrite=overwrite,
+                                    progress=progress, subdivide=subdivide)
+    except KeyboardInterrupt:
+        console.print(f"interrupted: the people still running were cancelled; finished ones "
+                      f"are in {escape(str(output))}; rerun the same command to resume",
+                      highlight=False, soft_wrap=True)
+        sys.exit(130)
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("done", "skipped", "failed")}
+    for row in rows:
+        if row["status"] == "failed":
+            console.print(f"[bold red]failed:[/] {escape(row['person'])}: "
+                          f"{escape(row['error'])}", highlight=False, soft_wrap=True)
+    out.print(f"{len(rows)} people: {counts['done']} done, {counts['skipped']} skipped "
+              f"(finished earlier), {counts['failed']} failed\n"
+              f"table:  {output / BATCH_CSV} (and batch.json)\n"
+              f"index:  {output / INDEX_HTML}\n"
+              f"time: {time.perf_counter() - started:.1f} s", highlight=False)
+    if counts["failed"]:
+        sys.exit(1)
 
 
 @app.command("track")

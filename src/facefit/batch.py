@@ -518,9 +518,9 @@ class _BatchFolder:
         for row in rows:
             writer.writerow({k: _format_csv(row.get(k)) for k in TABLE_COLUMNS})
         _write_text(self.out / BATCH_CSV, buffer.getvalue())
+        source = self.header["manifest"] or f"{len(rows)} people"
         _write_text(self.out / INDEX_HTML, render_index(
-            rows, title=f"facefit batch: {self.header['manifest']}",
-            thumbnails=self.thumbnails))
+            rows, title=f"facefit batch: {source}", thumbnails=self.thumbnails))
 
 
 def _format_csv(value) -> str:
@@ -693,13 +693,6 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
         except ImportError:
             raise _missing_dask() from None
 
-    out.mkdir(parents=True, exist_ok=True)
-    header = {"facefit_batch": 1, "manifest": str(manifest if isinstance(manifest, str |
-                                                                          PathLike) else
-                                                   "(Person entries)"),
-              "model": str(model), "options": _options_record(options), "started": _now()}
-    folder = _BatchFolder(out, header)
-    folder.record(files=[BATCH_JSON, BATCH_CSV, INDEX_HTML], dirs=[p.name for p in people])
     previous = _previous_rows(out)
     rows = {p.name: _empty_row(p.name) for p in people}
     todo: list[Person] = []
@@ -714,29 +707,46 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
         old = previous.get(person.name, {})
         for key in ("seconds", "attempts", "peak_rss_mb", "worker"):
             row[key] = old.get(key, row[key])
-        if (out / THUMBNAILS / f"{person.name}.png").is_file():
-            folder.thumbnails.add(person.name)
-        else:
-            folder.thumbnail(person.name)
+    log.info("batch of %d people: %d finished earlier, %d to do", len(people),
+             len(people) - len(todo), len(todo))
+    header = {"facefit_batch": 1,
+              "manifest": str(manifest) if isinstance(manifest, str | PathLike) else None,
+              "model": str(model), "options": _options_record(options), "started": _now()}
 
     def table() -> list[dict]:
         return [rows[p.name] for p in people]
 
-    folder.write(table(), finished=not todo)
-    log.info("batch of %d people: %d finished earlier, %d to do", len(people),
-             len(people) - len(todo), len(todo))
+    def prepare() -> _BatchFolder:
+        """OUT with its manifest, thumbnails of the finished people and the batch files."""
+        out.mkdir(parents=True, exist_ok=True)
+        folder = _BatchFolder(out, header)
+        folder.record(files=[BATCH_JSON, BATCH_CSV, INDEX_HTML],
+                      dirs=[p.name for p in people])
+        for person in people:
+            if rows[person.name]["status"] != "skipped":
+                continue
+            if (out / THUMBNAILS / f"{person.name}.png").is_file():
+                folder.thumbnails.add(person.name)
+            else:
+                folder.thumbnail(person.name)
+        folder.write(table(), finished=not todo)
+        return folder
+
     if not todo:
+        prepare()
         if progress is not None:
             progress(_progress_counts(rows, running=0))
         return table()
     n_workers = workers or max(1, min(os.cpu_count() or 1, len(todo)))
     try:
+        # the cluster first: an unreachable scheduler leaves no output behind
         with _terminate_as_exception(), _client(client, workers=n_workers) as dask_client:
-            _run(dask_client, todo, rows, folder, table, model=str(model),
+            _run(dask_client, todo, rows, prepare(), table, model=str(model),
                  overwrite=overwrite, options=options, retries=retries, progress=progress)
     finally:
         # after a local cluster is closed its killed workers' temporary folders can go
-        _remove_temporaries(out, todo)
+        if out.is_dir():
+            _remove_temporaries(out, todo)
     return table()
 
 

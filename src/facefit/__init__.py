@@ -7,6 +7,7 @@ Public API::
     result = facefit.personalize(model, ["neutral.ply", "smile.ply"])
     result.model.save("me.npz")
     frames = facefit.track(result.model, ["frame0001.ply", ...])
+    video = facefit.track_video(result.model, "take.mp4")   # facefit[video]
 """
 
 from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
@@ -27,6 +28,7 @@ __all__ = [
     "personalize",
     "personalize_many",
     "track",
+    "track_video",
 ]
 
 
@@ -44,4 +46,8 @@ def __getattr__(name: str):
         from facefit.fitting.tracking import track
 
         return track
+    if name == "track_video":  # MediaPipe and PyAV: facefit[video]
+        from facefit.fitting.video import track_video
+
+        return track_video
     raise AttributeError(f"module 'facefit' has no attribute {name!r}")

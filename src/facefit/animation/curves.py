@@ -523,13 +523,14 @@ def live_link_timecodes(times: np.ndarray, fps: float) -> list[str]:
 
 
 def write_live_link(curves: ExpressionCurves, path: str | PathLike, *, fps: float = 60.0,
-                    overwrite: bool = False) -> NameMap:
+                    overwrite: bool = False, head_rotation: np.ndarray | None = None
+                    ) -> NameMap:
     """Write curves as an Apple Live Link Face CSV (the layout :func:`read_curves` reads).
 
     Columns ``Timecode, BlendShapeCount``, the 52 Live Link blendshapes (any spelling of the
     curve names is matched, see :func:`facefit.animation.names.name_map`; shapes without a
-    curve are 0) and the 9 head and eye rotations (written as 0: facefit's pose is not
-    converted). Times start at ``00:00:00:00.000``; reading the file back with the same
+    curve are 0) and the 9 head and eye rotations (0 unless ``head_rotation`` gives the
+    head's). Times start at ``00:00:00:00.000``; reading the file back with the same
     ``fps`` gives the same times (to a thousandth of a frame) and weights (to 1e-7).
 
     Parameters
@@ -541,6 +542,8 @@ def write_live_link(curves: ExpressionCurves, path: str | PathLike, *, fps: floa
         The timecodes' frame rate.
     overwrite : bool, keyword-only
         Replace an existing file.
+    head_rotation : (T, 3) array, keyword-only, optional
+        ``HeadYaw, HeadPitch, HeadRoll`` per row in radians (the eye rotations stay 0).
 
     Returns
     -------
@@ -559,12 +562,19 @@ def write_live_link(curves: ExpressionCurves, path: str | PathLike, *, fps: floa
     weights = mapping.apply(curves.weights)
     codes = live_link_timecodes(curves.times - curves.times[0], fps)
     header = ["Timecode", "BlendShapeCount", *LIVE_LINK_NAMES, *LIVE_LINK_POSE_NAMES]
-    zeros = ",".join(["0"] * len(LIVE_LINK_POSE_NAMES))
+    rotations = np.zeros((curves.n_frames, len(LIVE_LINK_POSE_NAMES)))
+    if head_rotation is not None:
+        head = np.asarray(head_rotation, dtype=np.float64)
+        if head.shape != (curves.n_frames, 3) or not np.all(np.isfinite(head)):
+            raise InvalidInputError(f"head_rotation must be ({curves.n_frames}, 3) finite "
+                                    f"yaw, pitch, roll; got {head.shape}")
+        rotations[:, :3] = head
     # one C-level format per row instead of a Python loop over cells
-    row_format = ",".join(["%.7g"] * len(LIVE_LINK_NAMES))
+    row_format = ",".join(["%.7g"] * (len(LIVE_LINK_NAMES) + len(LIVE_LINK_POSE_NAMES)))
     lines = [",".join(header)]
-    lines.extend(f"{code},{LIVE_LINK_SHAPE_COUNT},{row_format % tuple(w)},{zeros}"
-                 for code, w in zip(codes, weights.tolist(), strict=True))
+    lines.extend(f"{code},{LIVE_LINK_SHAPE_COUNT},{row_format % tuple(w)}"
+                 for code, w in zip(codes, np.hstack([weights, rotations]).tolist(),
+                                    strict=True))
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
     if mapping.unmapped:

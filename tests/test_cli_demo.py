@@ -100,3 +100,26 @@ def test_unrelated_non_empty_folder_is_refused_and_untouched(tmp_path):
     assert "not empty" in result.output
     assert [p.name for p in tmp_path.iterdir()] == ["thesis.txt"]
     assert (tmp_path / "thesis.txt").read_text() == "do not delete"
+
+
+def test_demo_report_names_the_neutral_and_every_weight(demo_out):
+    report = json.loads((demo_out / "report.json").read_text())
+    scans = {s["name"]: s for s in report["scans"]}
+    # "neutral.ply" is designated by its name: all 52 weights held at exactly 0
+    assert scans["neutral"]["designated_neutral"]
+    assert len(scans["neutral"]["expression"]) == 52
+    assert set(scans["neutral"]["expression"].values()) == {0.0}
+    assert not scans["smile"]["designated_neutral"]
+    assert scans["smile"]["expression"]["mouthSmileLeft"] > 0.3
+    assert report["warnings"] == [] and all(s["warnings"] == [] for s in scans.values())
+    for scan in scans.values():   # landmarks were given: their residuals are reported
+        assert scan["landmarks"]["median"] < 3.0
+        assert 0.6 < scan["coverage"] <= 1.0
+
+
+def test_personalize_refuses_a_neutral_that_is_not_a_scan(tmp_path):
+    result = runner.invoke(app, ["personalize", str(EXAMPLES / "neutral.ply"), "-o",
+                                 str(tmp_path / "out"), "--neutral", "elsewhere.ply"])
+    assert result.exit_code == 1
+    assert "elsewhere.ply" in result.output and "not one of the given scans" in result.output
+    assert not (tmp_path / "out").exists()

@@ -153,3 +153,24 @@ def test_landmark_count_mismatch(setup, tmp_path):
     assert result.exit_code == 1
     assert "1 --landmarks file(s) for 2" in result.stderr
     assert not out.exists()
+
+
+def test_strict_refuses_an_implausible_frame_and_writes_nothing(setup, tmp_path):
+    # another face than the toy model's (its identity moved, plus 3 mm bumps): the frame
+    # still fits, but implausibly far off
+    model = small_face_model()
+    unit = model.mean / np.linalg.norm(model.mean, axis=1, keepdims=True)
+    bumps = 3.0 * _bumps(unit, [[0.3, 0.1, 1], [-0.3, 0.3, 1], [0.1, -0.4, 1]], 0.1).sum(1)
+    other = model.with_mean(model.instance(np.random.default_rng(5).normal(size=3))
+                            + bumps[:, None] * vertex_normals(model.mean, model.faces))
+    frame = tmp_path / "other_face.ply"
+    trimesh.Trimesh(other.instance(), other.faces, process=False).export(frame)
+    model.save(tmp_path / "toy.npz")
+    loose = runner.invoke(app, ["track", str(frame), "--model", str(tmp_path / "toy.npz"),
+                                "-o", str(tmp_path / "loose")])
+    assert loose.exit_code == 0, loose.output
+    strict = runner.invoke(app, ["track", str(frame), "--model", str(tmp_path / "toy.npz"),
+                                 "-o", str(tmp_path / "strict"), "--strict"])
+    assert strict.exit_code == 1
+    assert "--strict" in strict.output and "other_face.ply" in strict.output
+    assert not (tmp_path / "strict").exists()

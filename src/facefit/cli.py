@@ -20,7 +20,7 @@ from rich.logging import RichHandler
 from rich.markup import escape
 from rich.table import Table
 
-from facefit.errors import FacefitError
+from facefit.errors import FacefitError, FittingError
 
 app = typer.Typer(
     name="facefit",
@@ -326,7 +326,8 @@ def _landmark_list(landmarks: list[Path] | None, n_inputs: int, what: str = "sca
 
 def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path] | None,
                         units: str, out_dir: Path, *, overwrite: bool = False,
-                        started: float | None = None, **options) -> Path:
+                        started: float | None = None, neutral: str | None = "auto",
+                        strict: bool = False, **options) -> Path:
     """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``).
 
     ``started`` (``time.perf_counter()`` at the command's start) makes the printed time the
@@ -352,7 +353,10 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     marks = _landmark_list(landmarks, len(scans))
     with _Progress() as progress:
         result = personalize(model, [str(s) for s in scans], marks, units=units,
-                             progress=progress, **options)
+                             neutral=neutral, progress=progress, **options)
+        if strict and result.warnings:
+            raise FittingError(f"--strict: {len(result.warnings)} implausible fit(s), nothing "
+                               f"written; first: {result.warnings[0]}")
         attach_landmarks(result, marks)  # the report shows their residuals
         progress("writing", 0, 1)
         write_personalization(result, out_dir)
@@ -374,6 +378,13 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     return out_dir
 
 
+NeutralScan = Annotated[str, typer.Option(
+    help="The scan showing the neutral face, whose expression weights are held at 0 "
+         "(auto: the scan whose name contains 'neutral'; none: no such scan).")]
+Strict = Annotated[bool, typer.Option(
+    "--strict", help="Fail (exit 1, nothing written) when any fit looks implausible; "
+                     "otherwise such fits are reported and flagged in report.json.")]
+
 #: Options of ``facefit personalize`` that ``facefit batch`` takes once for every person.
 PersonalizeModel = Annotated[str, typer.Option(help="Built-in model name or model file.")]
 PersonalizeUnits = Annotated[str, typer.Option(help="Scan units: auto, mm, cm or m.")]
@@ -392,6 +403,8 @@ def personalize_command(
              ".txt/.npy/.pp).")] = None,
     units: PersonalizeUnits = "auto",
     subdivide: PersonalizeSubdivide = 1,
+    neutral: NeutralScan = "auto",
+    strict: Strict = False,
     overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
@@ -401,7 +414,8 @@ def personalize_command(
     if subdivide < 0:
         raise FacefitError(f"--subdivide must be 0 or more levels, got {subdivide}")
     run_personalization(model, scans, landmarks, units, output, overwrite=overwrite,
-                        started=started, subdivide=subdivide)
+                        started=started, subdivide=subdivide,
+                        neutral=None if neutral.lower() == "none" else neutral, strict=strict)
 
 
 class _BatchProgress:
@@ -519,6 +533,7 @@ def track_command(
     units: Annotated[str, typer.Option(help="Frame units: auto, mm, cm or m.")] = "auto",
     temporal_weight: Annotated[float, typer.Option(
         help="Temporal smoothness of the expression weights (0: off).")] = 0.0,
+    strict: Strict = False,
     overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
@@ -537,6 +552,9 @@ def track_command(
     with _Progress() as progress:
         result = track(model, paths, landmarks=marks, units=units, progress=progress,
                        temporal_weight=temporal_weight)
+        if strict and result.warnings:
+            raise FittingError(f"--strict: {len(result.warnings)} implausible frame fit(s), "
+                               f"nothing written; first: {result.warnings[0]}")
         progress("writing", 0, 1)
         write_tracking(result, output)
         progress("writing", 1, 1)

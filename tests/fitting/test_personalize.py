@@ -342,3 +342,74 @@ def test_scan_points_close_a_masked_gap_the_model_has(model):
     # mm with it; the bounds leave room for solver changes while telling the two apart.
     assert np.median(errors[0.0]) > 1.5
     assert np.median(errors[1.0]) < 0.5
+
+
+# ------------------------------------------------------------------- semantics and failures
+
+
+def test_a_neutral_scan_fits_with_small_weights_undesignated(fitted):
+    # The scans are arrays without names, so none is designated. Measured 0.06 and 0.10 on
+    # two units: the same amount every scan gets on top of its truth (0.76 for 0.7, ...),
+    # where the person's detail overlaps the synthetic expression bumps. A shift common to
+    # all scans is what only a designated neutral removes (next test); 0.15 bounds it.
+    assert fitted.neutral is None
+    assert fitted.expressions[0].max() <= 0.15
+
+
+def test_designated_neutral_keeps_zero_weights(model, person):
+    result = personalize(model, person["scans"], person["landmarks"], neutral=0, **FAST)
+    assert result.neutral == 0
+    assert np.all(result.expressions[0] == 0.0)
+    # the other scans keep their expressions (within 0.2, as the undesignated fit)
+    np.testing.assert_allclose(result.expressions[1:], EXPRESSIONS[1:], atol=0.2)
+
+
+def test_neutral_is_found_by_name_or_refused(model, person, tmp_path):
+    paths = [write_ply(tmp_path / name, s.vertices, s.faces)
+             for name, s in zip(["me_neutral.ply", "me_open.ply"], person["scans"][:2],
+                                strict=True)]
+    from facefit.fitting.personalize import _neutral_index
+    scans = [facefit.geometry.scan.load_scan(p) for p in paths]
+    names = [p.stem for p in paths]
+    assert _neutral_index("auto", scans, names) == 0
+    assert _neutral_index(paths[1], scans, names) == 1
+    assert _neutral_index("me_open", scans, names) == 1
+    assert _neutral_index(None, scans, names) is None
+    with pytest.raises(InvalidInputError, match=r"other\.ply"):
+        _neutral_index(tmp_path / "other.ply", scans, names)
+    with pytest.raises(InvalidInputError, match="out of range"):
+        _neutral_index(5, scans, names)
+
+
+def test_point_cloud_fits_as_well_as_the_mesh(model, person, fitted):
+    # The same scans as vertices only (normals estimated): measured 0.03 vs 0.03 mm RMS on
+    # the central face; the issue asks a cloud to fit as well as the mesh.
+    clouds = [Scan.from_arrays(s.vertices / s.to_mm, units=s.units) for s in person["scans"]]
+    result = personalize(model, clouds, person["landmarks"])
+    for k in range(3):
+        mesh = distance_summary(central_errors(model, person, fitted, k, "personalized"))
+        cloud = distance_summary(central_errors(model, person, result, k, "personalized"))
+        assert cloud["rms"] < 1.5 * mesh["rms"] + 0.02, (k, mesh, cloud)
+
+
+def test_fit_warnings_name_the_scan_and_the_reason():
+    from facefit.fitting.checks import fit_warnings
+
+    assert fit_warnings("a.ply", 0.2, 0.85, 1.5) == []
+    (bad,) = fit_warnings("a.ply", 1.4, 0.85, None)
+    assert bad.startswith("a.ply: implausible fit") and "1.40 mm" in bad
+    assert len(fit_warnings("a.ply", 1.4, 0.4, 9.0)) == 2
+
+
+def test_landmarks_of_another_scan_are_refused_naming_them(model, person, tmp_path):
+    path = tmp_path / "other.lmk68.txt"
+    np.savetxt(path, person["landmarks"][0] + 80.0)   # 80 mm away from the scan
+    with pytest.raises(FittingError, match=r"other\.lmk68\.txt"):
+        personalize(model, person["scans"][:1], [str(path)], **FAST)
+
+
+def test_scan_in_wrong_units_is_refused_naming_units_and_size(model, person, tmp_path):
+    path = write_ply(tmp_path / "metres.ply", person["scans"][METRES].vertices * 1e-3,
+                     person["scans"][METRES].faces)
+    with pytest.raises(FittingError, match=r"metres\.ply.*units 'mm'.*--units"):
+        personalize(model, [path], units="mm", **FAST)

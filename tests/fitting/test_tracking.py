@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from _fitting_helpers import face_model, rotation_angle_deg, subdivide
+from _fitting_helpers import face_model, person_detail, rotation_angle_deg, subdivide
 
 from facefit.errors import FacefitError, InvalidInputError
 from facefit.fitting.metrics import points_to_surface
@@ -323,3 +323,22 @@ def test_real_scan_tracks_better_with_the_personalised_model(shared_data):
     # personalised fit must also stay near the 0.5 mm accuracy of personalisation itself.
     assert rms["personalized"] < 0.75 * rms["identity"]
     assert rms["personalized"] < 1.1
+
+
+def test_a_frame_of_another_face_is_flagged_not_hidden(model, tmp_path):
+    # Another person (a random identity and 3 mm of detail) tracked with the mean model:
+    # the frame is fitted (median 1.15 mm measured, against under 0.1 mm for the model's
+    # own face), kept, and flagged, in the result and in report.json.
+    theta = np.random.default_rng(5).normal(size=model.n_identity)
+    other = model.with_mean(model.instance(theta) + person_detail(model, 3.0))
+    pose = Similarity.from_rotvec(1.0, [0.1, 0.2, 0.0], [5.0, -3.0, 10.0])
+    frame = make_frame(other, np.zeros(model.n_expression), pose)
+    result = track(model, [frame], landmarks=[frame_landmarks(other, np.zeros(4), pose)])
+    assert len(result.warnings) == 1 and "implausible fit" in result.warnings[0]
+    assert result.frames[0].warnings == result.warnings
+    good = track(model, [make_frame(model, np.zeros(model.n_expression), pose)])
+    assert good.warnings == []
+    out = write_tracking(result, tmp_path / "out")
+    report = json.loads((out / "report.json").read_text())
+    assert report["warnings"] == result.warnings
+    assert report["frames"][0]["warnings"] == result.warnings

@@ -338,7 +338,6 @@ def _grid(size, n=40):
     return v, f
 
 
-@pytest.mark.xfail(strict=False, reason="garbage rejection: fitting, lead")
 @pytest.mark.parametrize("shape", sorted(GARBAGE))
 def test_issue_garbage_is_not_personalised(tmp_path, shape):
     path = tmp_path / f"{shape}.ply"
@@ -349,7 +348,6 @@ def test_issue_garbage_is_not_personalised(tmp_path, shape):
     assert_unchanged(tmp_path, before)
 
 
-@pytest.mark.xfail(strict=False, reason="garbage rejection: fitting, lead")
 def test_issue_track_rejects_a_sphere(tmp_path):
     path = tmp_path / "sphere.ply"
     GARBAGE["sphere"]().export(path)

@@ -332,7 +332,7 @@ def joint_energy(scans: list[ScanData], priors: JointPriors, identity: np.ndarra
 
 def normal_offset_step(scans: list[ScanData], operator: sp.csr_matrix, directions: np.ndarray,
                        offsets: np.ndarray, *, regularizer_weights: np.ndarray,
-                       offset_weight: float) -> np.ndarray:
+                       offset_weight: float | np.ndarray) -> np.ndarray:
     """Exact minimiser over per-vertex offsets along fixed directions, the rest fixed.
 
     ``U* = s ⊙ d``: one scalar ``s_i`` per vertex along the unit direction ``d_i`` (the
@@ -358,8 +358,8 @@ def normal_offset_step(scans: list[ScanData], operator: sp.csr_matrix, direction
         The current ``s`` (mm), contained in every ``instance``.
     regularizer_weights : (N,)
         ``ω`` (γ and the scan count included).
-    offset_weight : float
-        ``μ``.
+    offset_weight : float or (N,)
+        ``μ``, per vertex when an array (IRLS weights of a robust amplitude prior).
 
     Returns
     -------
@@ -367,7 +367,7 @@ def normal_offset_step(scans: list[ScanData], operator: sp.csr_matrix, direction
         The new ``s`` (mm).
     """
     n = len(directions)
-    diagonal = np.full(n, float(offset_weight))
+    diagonal = np.broadcast_to(np.asarray(offset_weight, dtype=np.float64), (n,)).copy()
     rhs = np.zeros(n)
     for s in scans:
         base = s.instance - offsets[:, None] * directions

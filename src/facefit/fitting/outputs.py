@@ -72,7 +72,7 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
     """The content of ``report.json``."""
     model = result.model
     scans = []
-    for fit, stem in zip(result.fits, stems, strict=True):
+    for k, (fit, stem) in enumerate(zip(result.fits, stems, strict=True)):
         scans.append({
             "name": fit.name,
             "path": str(fit.scan.path) if fit.scan.path else None,
@@ -83,7 +83,15 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
             "pose_model_to_scan_mm": {
                 "scale": fit.pose.scale, "rotation": fit.pose.rotation.tolist(),
                 "translation": fit.pose.translation.tolist()},
-            "expression": _top_expressions(model.expression_names, fit.expression),
+            # every weight, by name: a neutral scan shows all zeros, not just "no top six"
+            "expression": {name: round(float(w), 4)
+                           for name, w in zip(model.expression_names, fit.expression,
+                                              strict=True)},
+            "main_expressions": _top_expressions(model.expression_names, fit.expression),
+            "designated_neutral": k == result.neutral,
+            "coverage": fit.metrics.get("coverage"),
+            "landmarks": fit.metrics.get("landmarks"),
+            "warnings": fit.warnings,
             "files": {"generic": f"fits/{stem}.generic.ply",
                       "personalized": f"fits/{stem}.personalized.ply"},
         })
@@ -102,6 +110,7 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "options": {k: list(v) if isinstance(v, tuple) else v
                     for k, v in vars(result.options).items()},
+        "warnings": result.warnings,
         "scans": scans,
         "history": result.history,
     }

@@ -27,6 +27,13 @@ import numpy as np
 from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FittingError, InvalidInputError
+from facefit.fitting.checks import (
+    check_face_overlap,
+    check_face_shape,
+    check_landmarks_on_scan,
+    check_scan_size,
+    fit_warnings,
+)
 from facefit.fitting.correspondences import (
     DEFAULT_EXCLUDED_REGIONS,
     Correspondences,
@@ -39,8 +46,14 @@ from facefit.fitting.correspondences import (
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
 from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
-from facefit.fitting.initialization import automatic_pose, automatic_poses, landmark_pose
-from facefit.fitting.joint import JointPriors, ScanData, joint_step, normal_offset_step
+from facefit.fitting.initialization import automatic_poses, landmark_pose
+from facefit.fitting.joint import (
+    JointPriors,
+    ScanData,
+    joint_energy,
+    joint_step,
+    normal_offset_step,
+)
 from facefit.fitting.metrics import (
     distance_summary,
     fit_to_scan_distances,
@@ -72,22 +85,11 @@ ProgressCallback = Callable[[str, int, int], None]
 #: How far the fit may move a scan's pose scale from its initial alignment (a factor).
 SCALE_FREEDOM = 1.25
 
-#: Fewest model face vertices (as a fraction of the unmasked ones) that must find the scan
-#: at the end of pass 1, and the largest median distance (mm) of those that do, for the
-#: scan to count as a face the model fits. Measured with the default model: bench and
-#: example faces end pass 1 at 80–86 % and 0.34–0.65 mm, a 300 mm slab at 26 % and 2.4 mm.
-MIN_OVERLAP = 0.5
-MAX_PASS1_MEDIAN_MM = 2.0
-
 #: Iterations of the pose-and-expression fit that judges each automatic-alignment candidate.
 START_ITERATIONS = 10
 
 #: A scan whose pass-1 median distance exceeds this multiple of the others' is re-aligned.
 STRAGGLER_FACTOR = 1.4
-
-#: Largest ratio between a scan's size (in the model frame) and the model's, either way: a
-#: head scan with shoulders and hair stays well inside it, a wrong unit does not.
-MAX_SIZE_RATIO = 6.0
 
 #: Margin (mm) around the model's covered region within which scan points are sampled for
 #: the scan-to-model term: room for the fit to grow where the model falls short.
@@ -123,7 +125,12 @@ class PersonalizeOptions(KeywordOptions):
         falling short of the scan. 0 switches it off.
     landmark_weight : float
         Weight of each landmark pair, relative to one model vertex's data term, at the start
-        of pass 1; it decays to zero by the end of pass 1 (landmarks guide, geometry decides).
+        of pass 1; it decays to ``landmark_floor`` times that by the end of pass 1 and
+        stays there through pass 2 (landmarks guide, geometry decides, but a weak anchor
+        keeps the features where the annotation puts them). Jaw-contour landmarks count
+        :data:`CONTOUR_LANDMARK_WEIGHT` as much.
+    landmark_floor : float
+        See ``landmark_weight``.
     max_distance : tuple of float
         Correspondence distance threshold (mm) at the first and the last iteration of each
         pass, interpolated geometrically; pairs farther apart are outliers (hair,
@@ -135,6 +142,27 @@ class PersonalizeOptions(KeywordOptions):
         Pairs whose normals disagree by more are dropped.
     exclude_regions : tuple of str
         Model regions without data correspondences.
+    expression_sparsity : float
+        ``ℓ`` of the L1 prior ``ℓ Σ_j ψ_kj`` on blendshape weights, per model vertex of the
+        data term: a unit is used only where it explains enough of a scan, so a neutral
+        face is not "explained" by a dozen small activations (:mod:`facefit.fitting.priors`).
+    frozen_expressions : tuple of str
+        Expression units held at 0 (fnmatch patterns); by default gaze, which moves no skin
+        a scan shows.
+    fit_scale : bool
+        Estimate a scale per scan besides the rigid pose. Off by default: scans and model
+        are in millimetres, the identity carries the person's size, and a free scale would
+        trade with it (1 % of scale is 1 mm at the chin).
+    pass2_identity : bool
+        Let pass 2 refine ``θ`` together with ``U*``. Off by default: wherever ``U*`` can
+        stand in for an identity mode along the normals, the identity prior then shrinks
+        ``θ`` and ``U*`` takes over, which keeps the surface but slides the face along it
+        (features leave their true places); with ``θ`` from pass 1, ``U*`` holds only the
+        detail the model cannot express.
+    robust_scale : (float, float)
+        Scale (mm) of the Cauchy weights ``1 / (1 + (d/c)²)`` on the plane pairs of pass 1,
+        annealed from the first to the second value: a person's bumps and dents are detail
+        for ``U*``, not evidence for the identity.
     """
 
     pass1_iterations: int = 10
@@ -148,6 +176,7 @@ class PersonalizeOptions(KeywordOptions):
     offset_weight: float = 1e-3
     coverage_weight: float = 1.0
     landmark_weight: float = 20.0
+    landmark_floor: float = 0.1
     max_distance: tuple[float, float] = (30.0, 3.0)
     median_factor: float = 3.0
     max_angle_deg: float = 60.0
@@ -155,8 +184,8 @@ class PersonalizeOptions(KeywordOptions):
     expression_sparsity: float = 1.0
     frozen_expressions: tuple[str, ...] = DEFAULT_FROZEN_EXPRESSIONS
     fit_scale: bool = False
-    pass2_identity: bool = True
-    robust_scale: tuple[float, float] | None = (3.0, 0.5)
+    pass2_identity: bool = False
+    robust_scale: tuple[float, float] = (3.0, 0.5)
 
 
 
@@ -181,8 +210,15 @@ class ScanFit:
     generic_errors, personalized_errors : (N,), (N',)
         Per fit vertex, the distance to the scan (mm); NaN where masked or off the scan.
     metrics : dict
-        ``{"generic": {...}, "personalized": {...}}``, each with ``"fit_to_scan"`` and
-        ``"scan_to_fit"`` distance statistics (mm).
+        ``{"generic": {...}, "personalized": {...}}``, each with ``"fit_to_scan"`` (over the
+        model vertices both fits put on the scan, so the passes compare like for like) and
+        ``"scan_to_fit"`` distance statistics (mm); ``"coverage"``: fraction of the model's
+        unmasked face on the scan; ``"landmarks"`` (when given): residuals (mm) between the
+        given landmarks and the fitted model's own.
+    landmarks : (68, 3), optional
+        The given landmarks in the scan frame (mm), iBUG order, NaN where undefined.
+    warnings : list of str
+        Why this fit looks implausible, if it does.
     """
 
     name: str
@@ -196,6 +232,8 @@ class ScanFit:
     generic_errors: np.ndarray | None = None
     personalized_errors: np.ndarray | None = None
     metrics: dict = dataclasses.field(default_factory=dict)
+    landmarks: np.ndarray | None = None
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     def to_scan_units(self, vertices: np.ndarray, pose: Similarity | None = None) -> np.ndarray:
         """Model-frame vertices ``(N, 3)`` in this scan's own frame and file units."""
@@ -224,6 +262,12 @@ class PersonalizationResult:
     timings : dict
         Seconds per stage.
     options : PersonalizeOptions
+    history : list of dict
+        One record per outer iteration (pass, threshold, median distances, energy).
+    warnings : list of str
+        Every scan's warnings (see :attr:`ScanFit.warnings`).
+    neutral : int or None
+        Index of the scan held at ``ψ = 0`` (the designated neutral), if any.
     """
 
     model: FaceModel
@@ -236,6 +280,8 @@ class PersonalizationResult:
     timings: dict
     options: PersonalizeOptions
     history: list[dict] = dataclasses.field(default_factory=list)
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    neutral: int | None = None
 
 
 @dataclasses.dataclass
@@ -248,6 +294,7 @@ class _ScanState:
     pose: Similarity
     landmarks: np.ndarray | None        # (L, 3) scan frame mm
     landmark_ids: np.ndarray | None     # (L,) model vertex ids
+    landmark_weights: np.ndarray | None  # (L,) relative weights
     expression: np.ndarray
     scale_bounds: tuple[float, float] = (0.0, np.inf)
     neutral: bool = False               # a designated neutral: ψ = 0
@@ -281,6 +328,39 @@ def _automatic_start(model: FaceModel, scan: Scan, index: ClosestPoints, name: s
     return best_start(fitter, index, scan, starts, iterations=START_ITERATIONS).pose
 
 
+def _full_landmarks(model: FaceModel, landmarks, k: int, state: _ScanState
+                    ) -> np.ndarray | None:
+    """Scan ``k``'s given landmarks as ``(68, 3)`` mm, scan frame, NaN where undefined."""
+    if landmarks is None or landmarks[k] is None:
+        return None
+    points = _scan_landmarks(state.scan, landmarks[k])
+    full = np.full((68, 3), np.nan)
+    full[landmark_rows(len(points))] = points
+    return full
+
+
+def _landmark_residuals(model: FaceModel, fit: ScanFit) -> dict:
+    """Distances (mm) between the given landmarks and the fitted model's own, per row."""
+    ids = model.landmarks["ibug68"]
+    fitted = fit.pose.apply(fit.personalized_vertices[np.maximum(ids, 0)])
+    residual = np.linalg.norm(fitted - fit.landmarks, axis=1)
+    residual[ids < 0] = np.nan
+    defined = np.isfinite(residual)
+    inner = defined & (np.arange(68) >= 17)
+    return {"median": float(np.median(residual[defined])),
+            "inner51_median": float(np.median(residual[inner])) if inner.any() else None,
+            "max": float(np.max(residual[defined])),
+            "per_landmark": [None if not np.isfinite(r) else round(float(r), 3)
+                             for r in residual]}
+
+
+def _landmark_source(landmarks, scan: Scan, name: str) -> str:
+    """How to name a scan's landmarks in a message: their file, else after the scan."""
+    if isinstance(landmarks, (str, PathLike)):
+        return str(landmarks)
+    return f"landmarks of {scan.path or name}"
+
+
 def _neutral_index(neutral, scans: list[Scan], names: list[str]) -> int | None:
     """The index of the designated neutral scan (see :func:`personalize`), or ``None``."""
     if neutral is None:
@@ -304,14 +384,23 @@ def _neutral_index(neutral, scans: list[Scan], names: list[str]) -> int | None:
                             f"({', '.join(names)})")
 
 
-def _landmark_pairs(model: FaceModel, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The defined scan landmarks ``(L', 3)`` and their model vertex ids ``(L',)``."""
+#: Relative weight of the 17 jaw-contour landmarks: annotators place them on the visible
+#: outline, which slides over the jaw with the view; the inner 51 are surface features.
+CONTOUR_LANDMARK_WEIGHT = 0.25
+
+
+def _landmark_pairs(model: FaceModel, points: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The defined scan landmarks ``(L', 3)``, their model vertex ids ``(L',)`` and their
+    relative weights ``(L',)``."""
     if "ibug68" not in model.landmarks:
         raise InvalidInputError(f"landmarks were given but model {model.name!r} has no "
                                 f"'ibug68' landmark set")
-    ids = model.landmarks["ibug68"][landmark_rows(len(points))]
+    rows = landmark_rows(len(points))
+    ids = model.landmarks["ibug68"][rows]
     defined = (ids >= 0) & np.all(np.isfinite(points), axis=1)  # inactive .pp points are NaN
-    return points[defined], ids[defined]
+    weights = np.where(rows < 17, CONTOUR_LANDMARK_WEIGHT, 1.0)
+    return points[defined], ids[defined], weights[defined]
 
 
 def _merge_targets(weights: np.ndarray, targets: np.ndarray, extra_weights: np.ndarray,
@@ -359,7 +448,7 @@ def _landmark_targets(state: _ScanState, n: int, weight: float):
     weights = np.zeros(n)
     targets = np.zeros((n, 3))
     if weight > 0 and state.landmarks is not None:
-        weights[state.landmark_ids] = weight
+        weights[state.landmark_ids] = weight * state.landmark_weights
         targets[state.landmark_ids] = state.pose.inverse().apply(state.landmarks)
     return weights, targets
 
@@ -530,7 +619,7 @@ class _Fitter:
         for it in range(iterations):
             max_distance = _geometric(*o.max_distance, it, iterations)
             lm_weight = landmark_schedule(it)
-            robust = None if offsets is not None or o.robust_scale is None else _geometric(
+            robust = None if offsets is not None else _geometric(
                 *o.robust_scale, it, iterations)
             data = [self.scan_data(state, samples, identity, self._offsets(offsets),
                                    max_distance=max_distance, landmark_weight=lm_weight,
@@ -551,6 +640,7 @@ class _Fitter:
                 offsets = new
             current = np.stack([s.expression for s in self.states])
             priors = self._priors(it, identity, current)
+            energy = joint_energy(data, priors, identity, current)
             step = joint_step(data, priors, identity, current, [s.pose for s in self.states])
             identity = step.identity
             for state, psi, motion in zip(self.states, step.expressions, step.motions,
@@ -559,6 +649,7 @@ class _Fitter:
                 state.pose = state.pose.compose(motion)
             record = {
                 "pass": label, "iteration": it + 1, "threshold_mm": max_distance,
+                "energy": energy,
                 "median_distance_mm": [float(np.median(s.last.distance[s.last.weights > 0]))
                                        for s in self.states],
                 "accepted": [s.last.n_accepted for s in self.states],
@@ -576,7 +667,7 @@ class _Fitter:
 
 
 def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np.ndarray,
-                        candidates: np.ndarray, with_scale: bool) -> bool:
+                        candidates: np.ndarray, options: PersonalizeOptions) -> bool:
     """Re-align, with the person's fitted head, scans that fit far worse than the others.
 
     One person's scans should all fit about equally well after pass 1; a scan whose median
@@ -596,8 +687,7 @@ def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np
     for state, median in zip(states, medians, strict=True):
         if state.landmarks is not None or median <= STRAGGLER_FACTOR * typical:
             continue
-        pose = automatic_pose(person, state.scan, state.index, state.name,
-                              with_scale=with_scale)
+        pose = _automatic_start(person, state.scan, state.index, state.name, options)
         m = person.instance()
         corr = find_correspondences(m, vertex_normals(m, model.faces), pose, state.index,
                                     candidates=candidates,
@@ -615,28 +705,21 @@ def _realign_stragglers(model: FaceModel, states: list[_ScanState], identity: np
 
 def _check_overlap(model: FaceModel, fitter: _Fitter) -> None:
     """Raise when, after pass 1, a scan covers too little of the model's face."""
-    face = np.zeros(model.n_vertices, dtype=bool)
-    face[model.regions.get("face", np.arange(model.n_vertices))] = True
-    face &= fitter.candidates
-    model_size = float(np.linalg.norm(np.ptp(model.mean, axis=0)))
+    face = _face_candidates(model, fitter.candidates)
     for state in fitter.states:
-        size = float(np.linalg.norm(np.ptp(state.scan.vertices, axis=0))) / state.pose.scale
-        if not 1 / MAX_SIZE_RATIO < size / model_size < MAX_SIZE_RATIO:
-            raise FittingError(
-                f"{state.scan.path or state.name}: after alignment the scan is "
-                f"{size / model_size:.3g} times the model's size; it is not a head scan in "
-                f"the given units ({state.scan.units}) — check the file and --units")
         covered = float(np.mean(state.last.weights[face] > 0))
         median = float(np.median(state.last.distance[state.last.weights > 0]))
         log.debug("%s: pass 1 covers %.0f%% of the face at a median of %.2f mm", state.name,
                   100 * covered, median)
-        if covered < MIN_OVERLAP or median > MAX_PASS1_MEDIAN_MM:
-            where = state.scan.path or state.name
-            raise FittingError(
-                f"{where}: after fitting, {covered:.0%} of the model's face lies on the scan "
-                f"at a median distance of {median:.2f} mm (need ≥ {MIN_OVERLAP:.0%} and ≤ "
-                f"{MAX_PASS1_MEDIAN_MM} mm); it does not look like a face scan in the given "
-                f"units ({state.scan.units}) — check the file, --units and landmarks")
+        check_face_overlap(str(state.scan.path or state.name), state.scan.units, covered,
+                           median)
+
+
+def _face_candidates(model: FaceModel, candidates: np.ndarray) -> np.ndarray:
+    """``(N,)`` bool: unmasked vertices of the model's face region (all when it has none)."""
+    face = np.zeros(model.n_vertices, dtype=bool)
+    face[model.regions.get("face", np.arange(model.n_vertices))] = True
+    return face & candidates
 
 
 @single_threaded_blas
@@ -691,21 +774,29 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     t0 = time.perf_counter()
     names = [_scan_name(scan, k) for k, scan in enumerate(loaded)]
+    neutral_index = _neutral_index(neutral, loaded, names)
     indices = [ClosestPoints.from_scan(scan) for scan in loaded]
     lm_points: list = [None] * len(loaded)
     lm_ids: list = [None] * len(loaded)
+    lm_weights: list = [None] * len(loaded)
     poses: list = [None] * len(loaded)
     for k, scan in enumerate(loaded):
+        check_scan_size(scan, model, str(scan.path or names[k]))
+    for k, scan in enumerate(loaded):
+        if progress:
+            progress("align", k, len(loaded))
         if landmarks is not None and landmarks[k] is not None:
             points = _scan_landmarks(scan, landmarks[k])
-            lm_points[k], lm_ids[k] = _landmark_pairs(model, points)
+            check_landmarks_on_scan(points, indices[k], _landmark_source(landmarks[k], scan,
+                                                                         names[k]))
+            lm_points[k], lm_ids[k], lm_weights[k] = _landmark_pairs(model, points)
             poses[k] = landmark_pose(model, points, with_scale=opts.fit_scale)
         else:
             poses[k] = _automatic_start(model, scan, indices[k], names[k], opts)
-    neutral_index = _neutral_index(neutral, loaded, names)
+
     # the fit may correct the initial scale, not shrink the model onto a patch of the scan
     states = [_ScanState(names[k], loaded[k], indices[k], poses[k], lm_points[k], lm_ids[k],
-                         model.expression_vector(),
+                         lm_weights[k], model.expression_vector(),
                          scale_bounds=(poses[k].scale / SCALE_FREEDOM,
                                        poses[k].scale * SCALE_FREEDOM),
                          neutral=k == neutral_index)
@@ -718,14 +809,16 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     n1 = opts.pass1_iterations
 
     def landmark_schedule(it: int) -> float:
-        return opts.landmark_weight * max(0.0, 1.0 - it / max(n1 - 1, 1))
+        return opts.landmark_weight * max(opts.landmark_floor, 1.0 - it / max(n1 - 1, 1))
 
     identity, _ = fitter.run(model.identity_vector(), None, iterations=n1,
                              landmark_schedule=landmark_schedule, label="pass 1")
-    if _realign_stragglers(model, states, identity, fitter.candidates, opts.fit_scale):
+    if _realign_stragglers(model, states, identity, fitter.candidates, opts):
         identity, _ = fitter.run(identity, None, iterations=n1,
-                                 landmark_schedule=lambda it: 0.0, label="pass 1 (realigned)")
+                                 landmark_schedule=landmark_schedule,
+                                 label="pass 1 (realigned)")
     _check_overlap(model, fitter)
+    check_face_shape(model, identity, ", ".join(str(s.scan.path or s.name) for s in states))
     identity_1 = identity.copy()
     generic = [(s.pose, s.expression.copy(), model.instance(identity, s.expression))
                for s in states]
@@ -735,13 +828,16 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     t0 = time.perf_counter()
     fitter2 = _Fitter(model, states, opts, progress, subdivide=opts.subdivide)
     fine = fitter2.model
+    resolution = fine.n_vertices / model.n_vertices
     fitter2.fixed_identity = not opts.pass2_identity
     # U* along the normals of the person's fitted neutral (see normal_offset_step)
     fitter2.directions = vertex_normals(fitter2.instance(identity, model.expression_vector(),
                                                          None), fine.faces)
     identity, normal_offsets = fitter2.run(identity, np.zeros(fine.n_vertices),
                                            iterations=opts.pass2_iterations,
-                                           landmark_schedule=lambda it: 0.0, label="pass 2")
+                                           landmark_schedule=lambda it: resolution
+                                           * opts.landmark_weight * opts.landmark_floor,
+                                           label="pass 2")
     offsets = fitter2._offsets(normal_offsets)
     timings["pass2"] = time.perf_counter() - t0
 
@@ -754,25 +850,50 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     t0 = time.perf_counter()
     fits = []
-    for state, (g_pose, g_expr, g_vertices) in zip(states, generic, strict=True):
+    warnings: list[str] = []
+    face = _face_candidates(model, fitter.candidates)
+    for k, (state, (g_pose, g_expr, g_vertices)) in enumerate(zip(states, generic,
+                                                                    strict=True)):
+        if progress:
+            progress("metrics", k, len(states))
         p_vertices = fine.instance(identity, state.expression) + offsets
         fit = ScanFit(state.name, state.scan, state.pose, state.expression.copy(), g_pose,
-                      g_expr, g_vertices, p_vertices)
-        for label, pose, vertices, faces, mask in (
-                ("generic", g_pose, g_vertices, model.faces, fitter.candidates),
-                ("personalized", state.pose, p_vertices, fine.faces, fitter2.candidates)):
-            in_scan = pose.apply(vertices)
-            errors = fit_to_scan_distances(state.index, in_scan, mask)
-            setattr(fit, f"{label}_errors", errors)
+                      g_expr, g_vertices, p_vertices,
+                      landmarks=_full_landmarks(model, landmarks, k, state))
+        fit.generic_errors = fit_to_scan_distances(state.index, g_pose.apply(g_vertices),
+                                                   fitter.candidates)
+        fit.personalized_errors = fit_to_scan_distances(
+            state.index, state.pose.apply(p_vertices), fitter2.candidates)
+        # like for like: the model's own vertices that both fits put on the scan
+        common = (np.isfinite(fit.generic_errors)
+                  & np.isfinite(fit.personalized_errors[: model.n_vertices]))
+        for label, pose, vertices, faces, errors in (
+                ("generic", g_pose, g_vertices, model.faces, fit.generic_errors),
+                ("personalized", state.pose, p_vertices, fine.faces,
+                 fit.personalized_errors)):
             fit.metrics[label] = {
-                "fit_to_scan": distance_summary(errors),
-                "scan_to_fit": distance_summary(scan_to_fit_distances(state.scan, in_scan,
-                                                                      faces)),
+                "fit_to_scan": distance_summary(errors[: model.n_vertices][common]),
+                "scan_to_fit": distance_summary(scan_to_fit_distances(
+                    state.scan, pose.apply(vertices), faces)),
             }
+        coverage = float(np.mean(np.isfinite(fit.personalized_errors[: model.n_vertices])
+                                 [face]))
+        fit.metrics["coverage"] = coverage
+        landmark_median = None
+        if fit.landmarks is not None and "ibug68" in model.landmarks:
+            fit.metrics["landmarks"] = _landmark_residuals(model, fit)
+            landmark_median = fit.metrics["landmarks"]["median"]
+        fit.warnings = fit_warnings(str(state.scan.path or state.name),
+                                    fit.metrics["personalized"]["fit_to_scan"]["median"],
+                                    coverage, landmark_median)
+        for message in fit.warnings:
+            log.warning("%s", message)
+        warnings.extend(fit.warnings)
         fits.append(fit)
     timings["metrics"] = time.perf_counter() - t0
     return PersonalizationResult(
         model=personalized, identity_model=identity_model, identity=identity,
         expressions=np.stack([s.expression for s in states]),
         poses=[s.pose for s in states], offsets=offsets, fits=fits, timings=timings,
-        options=opts, history=fitter.history + fitter2.history)
+        options=opts, history=fitter.history + fitter2.history, warnings=warnings,
+        neutral=neutral_index)

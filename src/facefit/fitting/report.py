@@ -635,6 +635,7 @@ def tracking_report_dict(result, stems: list[str]) -> dict:
                            for n, w in zip(result.expression_names, fit.expression,
                                            strict=True)},
             "file": f"fits/{stem}.ply",
+            "warnings": list(getattr(fit, "warnings", []) or []),
         })
     options = {k: list(v) if isinstance(v, tuple) else v
                for k, v in vars(result.options).items()}

@@ -28,6 +28,7 @@ import numpy as np
 from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FacefitError, FittingError, InvalidInputError
+from facefit.fitting.checks import check_scan_size
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
 from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
 from facefit.fitting.initialization import automatic_poses, landmark_pose
@@ -45,8 +46,10 @@ from facefit.models.base import FaceModel
 log = logging.getLogger(__name__)
 
 #: A frame counts as fitted when the median model-to-frame distance is at most this (mm)
-#: and this fraction of the face's data vertices found the frame; faces fit at 0.3–0.5 mm.
-MAX_MEDIAN_MM = 3.0
+#: and this fraction of the face's data vertices found the frame. Measured: frames of the
+#: person fit at 0.05–0.3 mm, other people with the default model at 0.7–1.1 mm; a 100 mm
+#: sphere at 2.5 mm, a 180 mm box at 4 mm.
+MAX_MEDIAN_MM = 2.0
 MIN_ACCEPTED = 0.3
 
 #: A fit beyond these is kept but flagged (warning, ``warnings`` in the report): a frame of
@@ -156,7 +159,11 @@ class FrameFit:
 
 @dataclasses.dataclass
 class TrackingResult:
-    """What :func:`track` returns: one :class:`FrameFit` per frame, in order."""
+    """What :func:`track` returns: one :class:`FrameFit` per frame, in order.
+
+    ``warnings`` collects every frame's; ``candidates`` ``(N,)`` bool marks the model
+    vertices that may carry data (not in a masked region).
+    """
 
     frames: list[FrameFit]
     expression_names: list[str]
@@ -164,6 +171,7 @@ class TrackingResult:
     options: TrackOptions
     seconds: float
     warnings: list[str] = dataclasses.field(default_factory=list)
+    candidates: np.ndarray | None = None
 
     @property
     def expressions(self) -> np.ndarray:
@@ -258,6 +266,7 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
         scan = source if isinstance(source, Scan) else load_scan(source, units=units)
         name = scan.path.stem if scan.path is not None else f"frame{k:05d}"
         where = scan.path or name
+        check_scan_size(scan, model, str(where))
         index = ClosestPoints.from_scan(scan)
         frame_landmarks = _landmarks_for(landmarks, k)
         result = None
@@ -299,7 +308,7 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
         if progress:
             progress("tracking", k + 1, len(sources))
     return TrackingResult(fits, list(model.expression_names), model.faces, opts,
-                          time.perf_counter() - t_start, warnings)
+                          time.perf_counter() - t_start, warnings, fitter.candidates)
 
 
 def _plausible(result, max_median: float) -> bool:

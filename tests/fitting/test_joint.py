@@ -1,0 +1,123 @@
+"""The joint point-to-plane Gauss–Newton step over coefficients and rigid poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _fitting_helpers import face_model
+
+from facefit.fitting.energies import detail_operator
+from facefit.fitting.joint import (
+    JointPriors,
+    ScanData,
+    joint_energy,
+    joint_gradient,
+    joint_step,
+    normal_offset_step,
+    pose_increment,
+)
+from facefit.fitting.solver import CoefficientBounds, Jacobians
+from facefit.geometry.scan import vertex_normals
+from facefit.geometry.transforms import Similarity
+
+
+@pytest.fixture(scope="module")
+def model():
+    return face_model()
+
+
+def priors_of(model, *, sparsity=0.0):
+    n_id, n_ex = model.n_identity, model.n_expression
+    bounds = CoefficientBounds(np.full(n_id, 0.5), np.full(n_ex, 0.01), np.full(n_id, -np.inf),
+                               np.full(n_id, np.inf), np.zeros(n_ex), np.ones(n_ex))
+    return JointPriors(bounds, np.full(n_ex, sparsity))
+
+
+def scan_data(model, jac, identity, psi, target, rng, *, motion=None):
+    """Half the vertices as plane pairs on the target surface, a few as point pairs."""
+    m = model.instance(identity, psi)
+    if motion is not None:
+        m = motion.apply(m)
+    n = len(m)
+    plane = rng.random(n) < 0.5
+    point = ~plane & (rng.random(n) < 0.1)
+    normals = vertex_normals(target, model.faces)
+    return ScanData(instance=m, jacobians=jac, point_weights=point * 1.0, point_targets=target,
+                    plane_weights=plane * 2.0, plane_normals=normals, plane_points=target,
+                    centre=model.mean.mean(axis=0))
+
+
+def test_gradient_matches_finite_differences(model):
+    rng = np.random.default_rng(0)
+    jac = Jacobians(model.identity_jacobian(), model.expression_jacobian())
+    identity = rng.normal(size=model.n_identity)
+    expressions = rng.uniform(0.1, 0.6, size=(2, model.n_expression))
+    targets = [model.instance(rng.normal(size=model.n_identity), e) for e in expressions]
+    scans = [scan_data(model, jac, identity, e, t, rng) for e, t in zip(expressions, targets,
+                                                                      strict=True)]
+    priors = priors_of(model, sparsity=0.3)
+    n_id, n_ex = model.n_identity, model.n_expression
+    x0 = np.concatenate([identity, expressions.ravel(), np.zeros(12)])
+
+    def energy(x):
+        theta, psi = x[:n_id], x[n_id: n_id + 2 * n_ex].reshape(2, n_ex)
+        moved = [pose_increment(x[n_id + 2 * n_ex + 6 * k: n_id + 2 * n_ex + 6 * (k + 1)],
+                                s.centre).apply(model.instance(theta, psi[k]))
+                 for k, s in enumerate(scans)]
+        return joint_energy(scans, priors, theta, psi, instances=moved)
+
+    h = 1e-6
+    numeric = np.array([(energy(x0 + h * e) - energy(x0 - h * e)) / (2 * h)
+                        for e in np.eye(len(x0))])
+    analytic = 2 * joint_gradient(scans, priors, identity, expressions)  # the half gradient
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_steps_recover_coefficients_and_poses_from_a_surface(model):
+    # The targets are the true surface only (plane pairs slide freely along it): the joint
+    # steps must still find the true coefficients and the small motion between the frames.
+    rng = np.random.default_rng(1)
+    jac = Jacobians(model.identity_jacobian(), model.expression_jacobian())
+    truth_id = rng.normal(scale=0.7, size=model.n_identity)
+    truth_ex = np.array([[0.5, 0.0, 0.3, 0.0], [0.0, 0.7, 0.0, 0.2]])
+    truth_motion = [Similarity.from_rotvec(1.0, [0.02, -0.03, 0.01], [1.5, -1.0, 0.5]),
+                    Similarity.from_rotvec(1.0, [-0.01, 0.02, 0.03], [-1.0, 0.5, 2.0])]
+    targets = [m.inverse().apply(model.instance(truth_id, e))
+               for m, e in zip(truth_motion, truth_ex, strict=True)]
+    identity, expressions = np.zeros(model.n_identity), np.zeros((2, model.n_expression))
+    motions = [Similarity.identity(), Similarity.identity()]
+    n_id, n_ex = model.n_identity, model.n_expression
+    # negligible priors: exact data must give the exact answer
+    priors = JointPriors(CoefficientBounds(np.full(n_id, 1e-9), np.full(n_ex, 1e-9),
+                                           np.full(n_id, -np.inf), np.full(n_id, np.inf),
+                                           np.zeros(n_ex), np.ones(n_ex)), np.zeros(n_ex))
+    for _ in range(8):
+        scans = [scan_data(model, jac, identity, e, t, np.random.default_rng(2), motion=m)
+                 for e, t, m in zip(expressions, targets, motions, strict=True)]
+        step = joint_step(scans, priors, identity, expressions, motions)
+        identity, expressions = step.identity, step.expressions
+        motions = [t.compose(m) for t, m in zip(step.motions, motions, strict=True)]
+    np.testing.assert_allclose(identity, truth_id, atol=1e-3)
+    np.testing.assert_allclose(expressions, truth_ex, atol=1e-3)
+    for fitted, true in zip(motions, truth_motion, strict=True):
+        # the fit moves the model onto the targets: the inverse of the frames' motion
+        np.testing.assert_allclose(fitted.inverse().matrix, true.matrix, atol=1e-4)
+
+
+def test_normal_offsets_take_detail_along_the_normals(model):
+    rng = np.random.default_rng(3)
+    jac = Jacobians(model.identity_jacobian(), model.expression_jacobian())
+    directions = vertex_normals(model.mean, model.faces)
+    detail = np.exp(-np.sum((model.mean - model.mean[np.argmax(model.mean[:, 2])]) ** 2, 1)
+                    / (2 * 15.0**2))            # a 1 mm bump on the nose, along the normals
+    target = model.mean + detail[:, None] * directions
+    scan = scan_data(model, jac, np.zeros(model.n_identity), np.zeros(model.n_expression),
+                     target, rng)
+    operator = detail_operator(model.mean, model.faces)
+    s = normal_offset_step([scan], operator, directions, np.zeros(len(model.mean)),
+                           regularizer_weights=np.full(len(model.mean), 0.01),
+                           offset_weight=1e-4)
+    seen = scan.plane_weights > 0
+    # recovered where the scan's planes see the bump (weak regulariser: a few % short)
+    assert np.abs(s - detail)[seen].max() < 0.05
+    assert s.shape == (len(model.mean),)

@@ -7,7 +7,9 @@ For every person in ``<shared>/data/bench`` (``FACEFIT_SHARED`` or ``../shared``
 without landmarks, the four training scans listed in ``person.json`` are personalised together.
 Per scan the distance from each ``<scan>.gt_narrow.npy`` point to the fitted surface (scan
 frame, mm) is summarised for the generic (pass-1) and the personalised (pass-2) fit; the
-acceptance of issue 5 is personalised RMS ≤ 0.5 mm and generic/personalised RMS ≥ 2.5.
+target (semantics issue; the earlier generic/personalised ratio is retired) is personalised
+RMS ≤ 0.5 mm with landmarks and ≤ 0.6 mm without. Vertex correspondence, rest pose and
+weights against exact truth: ``bench_semantics.py``.
 
 Baseline, same run: ``trimesh.registration.nricp_amberg`` with its default step schedule fits
 the model's mean mesh (started at facefit's landmark alignment, with the 68 landmarks as its
@@ -35,9 +37,8 @@ from facefit.models import load_model
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
 BENCH = SHARED / "data" / "bench"
-MAX_RMS_MM = 0.5
-MIN_RATIO = 2.5
-QUICK = {"pass1_iterations": 6, "pass2_iterations": 4}
+MAX_RMS_MM = {True: 0.5, False: 0.6}   # with / without landmarks
+QUICK = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}
 NRICP_THRESHOLD_MM = 10.0
 
 
@@ -61,9 +62,8 @@ def run_person(model, person: Path, use_landmarks: bool, options: dict):
                                              fit.generic_pose, gt))
         personal = distance_summary(gt_errors(fit, fit.personalized_vertices,
                                               result.model.faces, fit.pose, gt))
-        ratio = generic["rms"] / personal["rms"]
-        ok = personal["rms"] <= MAX_RMS_MM and ratio >= MIN_RATIO
-        rows.append((name, generic, personal, ratio, ok))
+        ok = personal["rms"] <= MAX_RMS_MM[use_landmarks]
+        rows.append((name, generic, personal, ok))
     return rows, seconds
 
 
@@ -104,9 +104,9 @@ def main() -> None:
     print(f"model {model.name}: {model.n_vertices} vertices, {model.n_identity} identity, "
           f"{model.n_expression} expression; options {options or 'defaults'}")
     header = (f"{'person':13s} {'lmk':3s} {'scan':8s} | {'generic':>7} {'personal':>8} "
-              f"{'ratio':>5} {'median':>6} {'p95':>6} | {'result':6s}")
-    print("RMS / median / p95 in mm at gt_narrow points (scan frame); "
-          f"PASS = personalised RMS <= {MAX_RMS_MM} and ratio >= {MIN_RATIO}")
+              f"{'median':>6} {'p95':>6} | {'result':6s}")
+    print("RMS / median / p95 in mm at gt_narrow points (scan frame); PASS = personalised "
+          f"RMS <= {MAX_RMS_MM[True]} with landmarks, <= {MAX_RMS_MM[False]} without")
     print(header)
     print("-" * len(header))
     times = {}
@@ -115,11 +115,11 @@ def main() -> None:
         for use_landmarks in (True, False):
             rows, seconds = run_person(model, person, use_landmarks, options)
             times[person.name, use_landmarks] = seconds
-            for name, generic, personal, ratio, ok in rows:
+            for name, generic, personal, ok in rows:
                 passed += ok
                 total += 1
                 print(f"{person.name:13s} {'yes' if use_landmarks else 'no':3s} {name:8s} | "
-                      f"{generic['rms']:7.3f} {personal['rms']:8.3f} {ratio:5.2f} "
+                      f"{generic['rms']:7.3f} {personal['rms']:8.3f} "
                       f"{personal['median']:6.3f} {personal['p95']:6.3f} | "
                       f"{'PASS' if ok else 'FAIL':6s}")
             print(f"{'':13s} {'':3s} {'time':8s} | {seconds:6.1f} s for {len(rows)} scans")

@@ -57,7 +57,7 @@ BENCH = SHARED / "data" / "bench"
 MIN_REDUCTION = 0.30
 CLOUD_POINTS = 20_000
 TARGET_FPS = 10.0
-QUICK = {"pass1_iterations": 6, "pass2_iterations": 4}
+QUICK = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}
 
 
 def gt_rms(fit, faces: np.ndarray, gt_path: Path) -> dict:

@@ -38,7 +38,8 @@ from facefit.batch import (
     read_batch_manifest,
 )
 
-FAST = {"pass1_iterations": 2, "pass2_iterations": 1, "subdivide": 0}
+FAST = {"pass1_iterations": 2, "unanchored_iterations": 2, "pass2_iterations": 1,
+        "subdivide": 0}
 #: (folder, scans) of the bench people used here; every scan has a .lmk68.txt.
 PEOPLE = {"p011": ("bench/person011_0", ("neutral", "smile")),
           "d021": ("bench_default/dperson021_0", ("neutral", "brows"))}

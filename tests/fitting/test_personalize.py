@@ -35,7 +35,7 @@ from facefit.models import load_model
 from facefit.models.multilinear import hosvd_model
 
 METRES = 1  # index of the scan stored in metres
-FAST = {"pass1_iterations": 6, "pass2_iterations": 4}
+FAST = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}
 
 
 def unit_directions(vertices: np.ndarray) -> np.ndarray:

@@ -105,8 +105,9 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
                   "expressions": model.n_expression},
         "offsets_mm": {"rms": float(np.sqrt(np.mean(offsets**2))),
                        "max": float(offsets.max())},
-        "iterations": {"pass1": result.options.pass1_iterations,
-                       "pass2": result.options.pass2_iterations},
+        # as run: pass 1 may have been repeated for re-aligned scans
+        "iterations": {"pass1": sum(r["pass"].startswith("pass 1") for r in result.history),
+                       "pass2": sum(r["pass"] == "pass 2" for r in result.history)},
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "options": {k: list(v) if isinstance(v, tuple) else v
                     for k, v in vars(result.options).items()},

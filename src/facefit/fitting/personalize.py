@@ -103,6 +103,11 @@ class PersonalizeOptions(KeywordOptions):
     ----------
     pass1_iterations, pass2_iterations : int
         Outer iterations (correspondences + IRLS refresh) of each pass.
+    unanchored_iterations : int
+        Pass-1 iterations, instead of ``pass1_iterations``, when a scan has no landmarks:
+        without an anchor the face settles into place more slowly (measured on the exact
+        bench without landmarks: vertex error 0.80 / 0.63 / 0.60 mm after 10 / 20 / 30
+        iterations; with landmarks 10 already gives what 30 does).
     subdivide : int
         Midpoint-subdivision levels applied to the model before pass 2, so ``U*`` can hold
         detail finer than the model mesh. The personalised model has the finer mesh.
@@ -166,6 +171,7 @@ class PersonalizeOptions(KeywordOptions):
     """
 
     pass1_iterations: int = 10
+    unanchored_iterations: int = 25
     pass2_iterations: int = 6
     subdivide: int = 1
     data_weight: float = 1.0
@@ -806,7 +812,8 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     # Pass 1: identity and expressions on the generic model.
     t0 = time.perf_counter()
     fitter = _Fitter(model, states, opts, progress)
-    n1 = opts.pass1_iterations
+    anchored = all(s.landmarks is not None for s in states)
+    n1 = opts.pass1_iterations if anchored else opts.unanchored_iterations
 
     def landmark_schedule(it: int) -> float:
         return opts.landmark_weight * max(opts.landmark_floor, 1.0 - it / max(n1 - 1, 1))

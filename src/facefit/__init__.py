@@ -10,8 +10,12 @@ Public API::
     video = facefit.track_video(result.model, "take.mp4")   # facefit[video]
 """
 
+from typing import TYPE_CHECKING
+
 from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
-from facefit.models import FaceModel, LinearFaceModel, MultilinearFaceModel, load_model
+
+if TYPE_CHECKING:
+    from facefit.models import FaceModel, LinearFaceModel, MultilinearFaceModel, load_model
 
 __version__ = "0.1.0"
 
@@ -32,8 +36,17 @@ __all__ = [
 ]
 
 
+#: Names that import numpy (the models) or the fitting stack on first use, so that
+#: ``import facefit`` and ``facefit --help`` stay fast.
+_MODELS = ("FaceModel", "LinearFaceModel", "MultilinearFaceModel", "load_model")
+
+
 def __getattr__(name: str):
     # The fitting stack imports libigl and the sparse solvers; keep `import facefit` light.
+    if name in _MODELS or name == "models":
+        import facefit.models as models
+
+        return models if name == "models" else getattr(models, name)
     if name == "personalize":
         from facefit.fitting.personalize import personalize
 

@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
@@ -538,6 +537,8 @@ def track_command(
     verbose: Verbose = False,
 ) -> None:
     """Track expression and pose per frame with a fixed identity (e.g. a personalised model)."""
+    import numpy as np
+
     from facefit.fitting.outputs import check_output_folder
     from facefit.fitting.tracking import TrackOptions, expand_frames, track, write_tracking
 
@@ -604,6 +605,8 @@ def track_video_command(
     with the head pose) and OUT/report.json (per frame: reprojection error, detection
     confidence, lost frames).
     """
+    import numpy as np
+
     from facefit.fitting.outputs import check_output_folder
     from facefit.fitting.video import VideoOptions, track_video, write_video_tracking
     from facefit.models import load_model

@@ -20,12 +20,14 @@ import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from os import PathLike
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
+
+if TYPE_CHECKING:  # scipy.sparse costs ~0.15 s to import; only subdivision needs it
+    import scipy.sparse as sp
 
 
 def first_non_finite(array: np.ndarray) -> tuple[int, ...]:
@@ -314,6 +316,8 @@ class FaceModel(ABC):
             whose fit would need more memory than is available
             (:func:`facefit._options.check_subdivision`).
         """
+        import scipy.sparse as sp
+
         from facefit._options import check_subdivision
         from facefit.geometry.subdivision import midpoint_subdivision
 

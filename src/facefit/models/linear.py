@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
 from facefit.models.base import FaceModel, first_non_finite
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 class LinearFaceModel(FaceModel):

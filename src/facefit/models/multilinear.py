@@ -13,12 +13,15 @@ the coefficients of a neutral training expression: :attr:`MultilinearFaceModel.n
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
 from facefit.models.base import CoefficientPrior, FaceModel, first_non_finite
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 class MultilinearFaceModel(FaceModel):

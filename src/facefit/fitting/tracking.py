@@ -83,8 +83,10 @@ class TrackOptions(KeywordOptions):
     max_angle_deg : float
         Largest accepted angle between model and scan normals.
     warm_start_max_median : float
-        A warm start whose median distance (mm) exceeds this is replaced by a fresh
-        alignment.
+        A warm start whose median distance (mm) exceeds this (or that matches under 60 % of
+        the face) is followed by a fresh alignment, and the better of the two is kept: the
+        person's frames fit at 0.05–0.3 mm, while a warm start from a very different pose
+        can settle on a wrong but smooth fit at 1–2 mm.
     exclude_regions : tuple of str
         Model regions without data.
     expression_sparsity : float
@@ -107,7 +109,7 @@ class TrackOptions(KeywordOptions):
     max_vertices: int = 4000
     max_distance: tuple[float, float] = (20.0, 6.0)
     max_angle_deg: float = 60.0
-    warm_start_max_median: float = 2.0
+    warm_start_max_median: float = 0.8
     exclude_regions: tuple[str, ...] = DEFAULT_EXCLUDED_REGIONS
     expression_sparsity: float = 3.0
     frozen_expressions: tuple[str, ...] = DEFAULT_FROZEN_EXPRESSIONS

@@ -132,3 +132,108 @@ def test_missing_file_and_metadata_json(tmp_path):
 def _tiny():
     return facefit.LinearFaceModel(np.zeros((3, 3)), [[0, 1, 2]], np.zeros((3, 3, 1)),
                                    np.zeros((3, 3, 0)))
+
+
+# ---------------------------------------------------- version 2: subdivided bases once
+def _personalised(model, levels=1, seed=0):
+    """What personalisation saves: ``model`` subdivided, with a new mean (``S + U*``) and a
+    fitted identity."""
+    rng = np.random.default_rng(seed)
+    fine = model.subdivided(levels)
+    return fine.with_mean(fine.mean + rng.normal(scale=0.5, size=fine.mean.shape),
+                          identity=rng.normal(size=model.n_identity),
+                          metadata={"personalized_from": "test"})
+
+
+def _stored(path):
+    with np.load(path, allow_pickle=False) as archive:
+        return {key: archive[key] for key in archive.files}
+
+
+@pytest.mark.parametrize("levels", [1, 2])
+def test_subdivided_bases_are_stored_once_and_rebuilt_exactly(any_model, tmp_path, levels):
+    person = _personalised(any_model, levels)
+    path = tmp_path / "person.npz"
+    save_native(person, path)
+    stored = _stored(path)
+    assert int(stored["format_version"]) == 2 and int(stored["basis_levels"]) == levels
+    np.testing.assert_array_equal(stored["basis_faces"], any_model.faces)
+    for key, value in stored.items():
+        if key in ("identity_basis", "expression_basis", "core"):
+            assert len(value) == any_model.n_vertices  # the coarse rows only
+    back = load_native(path)
+    assert_same_model(back, person, np.float64)
+    rng = np.random.default_rng(1)
+    theta, psi = rng.normal(size=person.n_identity), rng.uniform(size=person.n_expression)
+    # the same sparse products as subdivided(): bit for bit in float64
+    np.testing.assert_array_equal(back.instance(theta, psi), person.instance(theta, psi))
+    np.testing.assert_array_equal(back.identity_jacobian(theta, psi),
+                                  person.identity_jacobian(theta, psi))
+    np.testing.assert_array_equal(back.expression_jacobian(theta, psi),
+                                  person.expression_jacobian(theta, psi))
+    np.testing.assert_array_equal(back.subdivided().instance(theta, psi),
+                                  person.subdivided().instance(theta, psi))
+    # and it is the dense (version 1) file's model
+    save_native(person, tmp_path / "dense.npz", compact=False)
+    assert int(_stored(tmp_path / "dense.npz")["format_version"]) == 1
+    dense = facefit.load_model(tmp_path / "dense.npz")
+    assert_same_model(dense, back, np.float64)
+
+
+def test_personalised_default_model_file_is_small_and_exact(tmp_path):
+    """The default model personalised (17k vertices) in float32, as ``facefit personalize``
+    writes it: 6.7 MB instead of 28 MB, and the model that comes back equals the one in
+    memory to float32 rounding of the mean (< 1e-5 mm for a head within ±256 mm)."""
+    from facefit.fitting.outputs import save_native as written_by_personalize
+
+    assert written_by_personalize is save_native
+    person = _personalised(facefit.load_model("default"))
+    save_native(person, tmp_path / "person.npz", dtype=np.float32)
+    save_native(person, tmp_path / "dense.npz", dtype=np.float32, compact=False)
+    size, dense_size = ((tmp_path / name).stat().st_size / 2**20
+                        for name in ("person.npz", "dense.npz"))
+    assert size <= 8.0 and dense_size > 3 * size
+    back, dense = facefit.load_model(tmp_path / "person.npz"), load_native(tmp_path / "dense.npz")
+    # the default model's bases are float32 values: the coarse ones are stored exactly, so
+    # the rebuilt fine ones are the in-memory ones exactly
+    np.testing.assert_array_equal(back.identity_basis, person.identity_basis)
+    np.testing.assert_array_equal(back.expression_basis, person.expression_basis)
+    rng = np.random.default_rng(2)
+    for theta, psi in ((None, None), (rng.normal(size=person.n_identity),
+                                      rng.uniform(size=person.n_expression))):
+        exact = person.instance(theta, psi)
+        assert np.abs(back.instance(theta, psi) - exact).max() < 1e-5
+        # the dense float32 file rounds every fine basis entry: no more exact than this one
+        assert np.abs(dense.instance(theta, psi) - exact).max() < 1e-4
+    assert back.landmarks.keys() == person.landmarks.keys()
+    for name in person.regions:
+        np.testing.assert_array_equal(back.regions[name], person.regions[name])
+
+
+def test_bases_that_are_not_midpoint_averages_stay_dense(linear_model, tmp_path):
+    person = _personalised(linear_model)
+    bumped = person.identity_basis.copy()
+    bumped[-1, 0, 0] += 1e-3  # one new vertex no longer halfway between its edge ends
+    odd = facefit.LinearFaceModel(person.mean, person.faces, bumped, person.expression_basis,
+                                  identity_names=person.identity_names,
+                                  expression_names=person.expression_names)
+    save_native(odd, tmp_path / "odd.npz")
+    stored = _stored(tmp_path / "odd.npz")
+    assert int(stored["format_version"]) == 1 and "basis_levels" not in stored
+    np.testing.assert_array_equal(load_native(tmp_path / "odd.npz").identity_basis, bumped)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"basis_levels": np.array(7)}, r"'basis_levels': expected an integer in 1\.\.5"),
+    ({"basis_levels": np.array(2)}, r"subdivided 2 times give"),
+    ({"basis_faces": np.array([[0, 1, 99]])}, r"'basis_faces': expected \(F, 3\) vertex ids"),
+    ({"basis_faces": "reversed"}, r"does not give the model's triangles"),
+])
+def test_inconsistent_subdivided_bases_name_the_file(linear_model, tmp_path, change, message):
+    arrays = model_arrays(_personalised(linear_model))
+    assert int(arrays["basis_levels"]) == 1
+    if isinstance(change.get("basis_faces"), str):
+        change = {"basis_faces": arrays["basis_faces"][:, ::-1].copy()}
+    np.savez(tmp_path / "bad.npz", **dict(arrays, **change))
+    with pytest.raises(FileFormatError, match=r"bad.npz: .*" + message):
+        load_native(tmp_path / "bad.npz")

@@ -129,7 +129,9 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
     stems = unique_stems(result.fits)
     with atomic_path(out_dir) as tmp:
         (tmp / "fits").mkdir(parents=True)
-        # float32 keeps the files at half the size; 1e-5 mm is far below any fit error
+        # float32 keeps the files at half the size; 1e-5 mm is far below any fit error.
+        # The personalised model's bases are the source's subdivided: stored once, on
+        # the coarse mesh (native format version 2; 6.7 MB instead of 28 MB)
         save_native(result.model, tmp / "personalized.npz", dtype=np.float32)
         save_native(result.identity_model, tmp / "identity.npz", dtype=np.float32)
         for fit, stem in zip(result.fits, stems, strict=True):

@@ -24,10 +24,24 @@ key                         dtype, shape                meaning
 ``landmarks/<set>``         int (L,)                    vertex ids, ``-1`` where undefined
 ``regions/<name>``          int (R,)                    vertex ids
 ``metadata_json``           str scalar                  JSON: name, source, licence, ...
+``basis_levels``            int scalar                  version 2 only, see below
+``basis_faces``             int (F₀, 3)                 version 2 only, see below
 ==========================  ==========================  =======================================
 
 Floating-point arrays keep the dtype they were saved with (the embedded default model is
 float32 to stay small); they are converted to float64 on load.
+
+Format version 2 stores the bases of a subdivided model once, on the coarse mesh. A
+personalised model is its source model subdivided (:meth:`FaceModel.subdivided`) with a new
+mean ``S + U*``, so its dense bases are the source's interpolated at the edge midpoints,
+``basis_levels`` times; such a file holds the coarse bases (``identity_basis`` /
+``expression_basis`` / ``core`` with ``N₀`` rows) and the coarse triangles ``basis_faces``,
+next to the model's own ``mean``, ``faces``, landmarks and regions (all on the fine mesh).
+Loading subdivides the bases again with the same operator, so the model comes back as it
+was saved: bit for bit where the coarse bases are exactly representable in the file's
+dtype (a personalised default model in float32), else within that dtype's rounding (as a
+dense file would be). :func:`save_native` writes this form whenever the bases are such an
+interpolation (checked, not assumed), and version 1 otherwise; files of both versions load.
 """
 
 from __future__ import annotations
@@ -44,17 +58,105 @@ from facefit.errors import FileFormatError
 from facefit.models.base import CoefficientPrior, FaceModel
 
 FORMAT_NAME = "facefit-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Most subdivision levels a version-2 file may ask the loader to redo.
+MAX_BASIS_LEVELS = 5
 
 
-def model_arrays(model: FaceModel, *, dtype=np.float64) -> dict[str, np.ndarray]:
-    """The native-format arrays of ``model`` (floating-point data cast to ``dtype``)."""
+def _basis_arrays(model: FaceModel) -> dict[str, np.ndarray]:
+    """The per-vertex bases of ``model`` by entry name (``(N, ...)`` float64)."""
+    if model.kind == "linear":
+        return {"identity_basis": model.identity_basis,
+                "expression_basis": model.expression_basis}
+    if model.kind == "multilinear":
+        return {"core": model.core}
+    raise TypeError(f"cannot save a model of kind {model.kind!r}")
+
+
+def _subdivide_bases(bases: dict[str, np.ndarray], faces: np.ndarray, levels: int
+                     ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Bases ``(N₀, ...)`` on ``faces`` interpolated ``levels`` times at the edge midpoints.
+
+    The same sparse products, level by level, as :meth:`FaceModel.subdivided`, so the
+    result equals the subdivided model's bases bit for bit. Returns the bases and the fine
+    triangles.
+    """
+    from facefit.geometry.subdivision import midpoint_subdivision
+
+    for _ in range(levels):
+        n = len(next(iter(bases.values())))
+        operator, faces = midpoint_subdivision(faces, n)
+        bases = {key: (operator @ value.reshape(n, -1)).reshape(operator.shape[0],
+                                                                *value.shape[1:])
+                 for key, value in bases.items()}
+    return bases, faces
+
+
+def _coarse_bases(model: FaceModel, dtype) -> tuple[int, np.ndarray, dict[str, np.ndarray]]:
+    """How often the bases of ``model`` are a midpoint subdivision of coarser bases.
+
+    Peels subdivision levels off while the triangles are those of
+    :func:`facefit.geometry.subdivision.midpoint_subdivision` of coarser ones and the bases
+    of the new vertices are the averages of their edge ends, up to the rounding of ``dtype``
+    (what storing them densely in ``dtype`` would cost anyway).
+
+    Returns
+    -------
+    levels : int
+        0 when the bases are not interpolated.
+    faces : (F₀, 3) int64
+        The coarsest triangles.
+    bases : dict of str to (N₀, ...) float64
+        The coarsest bases (the first ``N₀`` rows of the model's: old vertices keep their
+        ids).
+    """
+    from facefit.geometry.subdivision import midpoint_subdivision
+
+    faces, bases = model.faces, _basis_arrays(model)
+    levels = 0
+    eps = float(np.finfo(dtype).eps) if np.issubdtype(dtype, np.floating) else 0.0
+    while levels < MAX_BASIS_LEVELS and len(faces) and len(faces) % 4 == 0:
+        n_fine, quarter = len(next(iter(bases.values()))), len(faces) // 4
+        coarse = np.stack([faces[:quarter, 0], faces[quarter:2 * quarter, 1],
+                           faces[2 * quarter:3 * quarter, 2]], axis=1)
+        corners = np.sort(coarse[:, [[1, 2], [2, 0], [0, 1]]].reshape(-1, 2), axis=1)
+        n_coarse = n_fine - len(np.unique(corners, axis=0))
+        if n_coarse <= int(coarse.max()) or n_coarse <= 0:
+            break
+        operator, fine = midpoint_subdivision(coarse, n_coarse)
+        if not np.array_equal(fine, faces):
+            break
+        coarser = {key: value[:n_coarse] for key, value in bases.items()}
+        close = True
+        for key, value in bases.items():
+            rebuilt = operator @ coarser[key].reshape(n_coarse, -1)
+            scale = float(np.abs(value).max(initial=0.0))
+            if np.abs(rebuilt - value.reshape(n_fine, -1)).max(initial=0.0) > eps * scale:
+                close = False
+                break
+        if not close:
+            break
+        faces, bases, levels = coarse, coarser, levels + 1
+    return levels, faces, bases
+
+
+def model_arrays(model: FaceModel, *, dtype=np.float64, compact: bool = True
+                 ) -> dict[str, np.ndarray]:
+    """The native-format arrays of ``model`` (floating-point data cast to ``dtype``).
+
+    ``compact``: a model whose bases are a midpoint subdivision of coarser ones (a
+    personalised model) stores them once, on the coarse mesh (format version 2, see the
+    module docstring); otherwise, or with ``compact=False``, the dense bases (version 1).
+    """
+    levels, coarse_faces, bases = _coarse_bases(model, dtype) if compact else (
+        0, model.faces, _basis_arrays(model))
+    index_type = np.int32 if model.n_vertices < 2**31 else np.int64
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT_NAME),
-        "format_version": np.array(FORMAT_VERSION),
+        "format_version": np.array(2 if levels else 1),
         "kind": np.array(model.kind),
         "mean": model.mean.astype(dtype),
-        "faces": model.faces.astype(np.int32 if model.n_vertices < 2**31 else np.int64),
+        "faces": model.faces.astype(index_type),
         "identity_names": np.array(model.identity_names, dtype=str).reshape(-1),
         "expression_names": np.array(model.expression_names, dtype=str).reshape(-1),
         "identity": model.identity.astype(np.float64),
@@ -65,13 +167,11 @@ def model_arrays(model: FaceModel, *, dtype=np.float64) -> dict[str, np.ndarray]
         arrays[f"{what}_sigma"] = prior.sigma
         arrays[f"{what}_lower"] = prior.lower
         arrays[f"{what}_upper"] = prior.upper
-    if model.kind == "linear":
-        arrays["identity_basis"] = model.identity_basis.astype(dtype)
-        arrays["expression_basis"] = model.expression_basis.astype(dtype)
-    elif model.kind == "multilinear":
-        arrays["core"] = model.core.astype(dtype)
-    else:
-        raise TypeError(f"cannot save a model of kind {model.kind!r}")
+    for key, value in bases.items():
+        arrays[key] = value.astype(dtype)
+    if levels:
+        arrays["basis_levels"] = np.array(levels)
+        arrays["basis_faces"] = coarse_faces.astype(index_type)
     for name, ids in model.landmarks.items():
         arrays[f"landmarks/{name}"] = ids.astype(np.int32)
     for name, ids in model.regions.items():
@@ -80,15 +180,18 @@ def model_arrays(model: FaceModel, *, dtype=np.float64) -> dict[str, np.ndarray]
 
 
 def save_native(model: FaceModel, path: str | PathLike, *, dtype=np.float64,
-                compress: bool = True) -> None:
+                compress: bool = True, compact: bool = True) -> None:
     """Write ``model`` to ``path`` (``.npz``) atomically.
 
     ``dtype=np.float32`` halves the size at ~1e-4 mm precision (used for the embedded model).
+    ``compact``: the bases of a subdivided model (a personalised one) are stored once, on
+    the coarse mesh (see the module docstring: the default model personalised is 6.8 MB
+    instead of 29 MB in float32).
     """
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
-    arrays = model_arrays(model, dtype=dtype)
+    arrays = model_arrays(model, dtype=dtype, compact=compact)
     with atomic_path(path) as tmp:
         (np.savez_compressed if compress else np.savez)(tmp, **arrays)
 
@@ -191,7 +294,49 @@ def load_native(path: str | PathLike) -> FaceModel:
             metadata=metadata,
         )
         mean, faces = need("mean", ndim=2), need("faces", "iu", 2)
+        bases = ({"identity_basis": need("identity_basis", ndim=3),
+                  "expression_basis": need("expression_basis", ndim=3)}
+                 if kind == "linear" else {"core": need("core", ndim=4)})
+        if version >= 2 and "basis_levels" in arrays:
+            bases = _rebuilt_bases(path, arrays, need, bases, faces, len(mean))
         if kind == "linear":
-            return LinearFaceModel(mean, faces, need("identity_basis", ndim=3),
-                                   need("expression_basis", ndim=3), **common)
-        return MultilinearFaceModel(mean, faces, need("core", ndim=4), **common)
+            return LinearFaceModel(mean, faces, bases["identity_basis"],
+                                   bases["expression_basis"], **common)
+        return MultilinearFaceModel(mean, faces, bases["core"], **common)
+
+
+def _rebuilt_bases(path: Path, arrays: dict, need, bases: dict[str, np.ndarray],
+                   faces: np.ndarray, n_vertices: int) -> dict[str, np.ndarray]:
+    """The dense bases of a version-2 file: its coarse bases subdivided ``basis_levels``
+    times, checked against the model's own triangles and vertex count."""
+    levels = need("basis_levels", "iu")
+    if levels.shape != () or not 1 <= int(levels) <= MAX_BASIS_LEVELS:
+        raise FileFormatError(path, f"entry 'basis_levels': expected an integer in "
+                                    f"1..{MAX_BASIS_LEVELS}, found {levels!r}")
+    coarse_faces = need("basis_faces", "iu", 2)
+    rows = {len(value) for value in bases.values()}
+    if len(rows) != 1:
+        raise FileFormatError(path, "the bases have different numbers of rows: "
+                                    f"{sorted(rows)}")
+    n_coarse = rows.pop()
+    if coarse_faces.shape[1:] != (3,) or len(coarse_faces) == 0 or \
+            coarse_faces.min() < 0 or coarse_faces.max() >= n_coarse:
+        raise FileFormatError(path, f"entry 'basis_faces': expected (F, 3) vertex ids below "
+                                    f"{n_coarse}, found shape {coarse_faces.shape}")
+    # the size the subdivision will have, from the edge count, before allocating it
+    expected_faces = len(coarse_faces) * 4 ** int(levels)
+    if expected_faces != len(faces):
+        raise FileFormatError(path, f"entry 'basis_faces': {len(coarse_faces)} triangles "
+                                    f"subdivided {int(levels)} times give {expected_faces}, "
+                                    f"but the model has {len(faces)}")
+    dense, fine = _subdivide_bases({key: np.asarray(value, dtype=np.float64)
+                                    for key, value in bases.items()},
+                                   coarse_faces.astype(np.int64), int(levels))
+    if len(fine) != len(faces) or not np.array_equal(fine, faces):
+        raise FileFormatError(path, f"entry 'basis_faces' subdivided {int(levels)} times "
+                                    f"does not give the model's triangles 'faces'")
+    n_fine = len(next(iter(dense.values())))
+    if n_fine != n_vertices:
+        raise FileFormatError(path, f"the bases subdivided {int(levels)} times have {n_fine} "
+                                    f"vertices, but the mean has {n_vertices}")
+    return dense

@@ -26,13 +26,12 @@ import argparse
 import json
 import logging
 import os
-import resource
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
-from facefit.batch import Person, personalize_many
+from facefit.batch import Person, peak_rss_mb, personalize_many
 from facefit.fitting.outputs import write_personalization
 from facefit.fitting.personalize import personalize
 from facefit.fitting.report import attach_landmarks
@@ -95,6 +94,9 @@ def main() -> None:
     parser.add_argument("--subdivide", type=int, default=1)
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    import distributed  # noqa: F401  (importing it sets its loggers to INFO)
+
+    logging.getLogger("distributed").setLevel(logging.WARNING)
     options = dict(QUICK if args.quick else {}, subdivide=args.subdivide)
     people = bench_people(args.repeat)
     scan_mb = sum(Path(s).stat().st_size for p in people for s in p.scans) / 1e6 / len(people)
@@ -104,7 +106,7 @@ def main() -> None:
     try:
         print(f"sequential loop: {load()}")
         seq_wall, seq_times = sequential(people, work / "sequential", options)
-        seq_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        seq_rss = peak_rss_mb()
         print(f"  {seq_wall:.1f} s, {3600 * len(people) / seq_wall:.1f} people/h; per person "
               f"{min(seq_times):.1f}-{max(seq_times):.1f} s (mean "
               f"{sum(seq_times) / len(seq_times):.1f}); peak RSS of this process "

@@ -45,13 +45,15 @@ PEOPLE = {"p011": ("bench/person011_0", ("neutral", "smile")),
           "d021": ("bench_default/dperson021_0", ("neutral", "brows"))}
 
 
-def write_csv(path: Path, data: Path, people=PEOPLE, extra_rows=()) -> Path:
-    rows = [("person", "scan", "landmarks")]
+def write_csv(path: Path, data: Path, people=PEOPLE, extra_rows=(), neutral=None) -> Path:
+    """A manifest of ``people`` (``neutral``: person -> the neutral column's value)."""
+    rows = [("person", "scan", "landmarks", "neutral")]
     for name, (folder, scans) in people.items():
         for scan in scans:
             rows.append((name, str(data / folder / f"{scan}.ply"),
-                         str(data / folder / f"{scan}.lmk68.txt")))
-    rows.extend(extra_rows)
+                         str(data / folder / f"{scan}.lmk68.txt"),
+                         (neutral or {}).get(name, "")))
+    rows.extend(row + ("",) * (4 - len(row)) for row in extra_rows)
     with path.open("w", newline="") as handle:
         csv.writer(handle).writerows(rows)
     return path
@@ -215,8 +217,9 @@ def _numbers(value, prefix=""):
 
 
 def test_cli_batch_writes_what_personalize_writes(shared_data, tmp_path):
-    """facefit batch (its own 2-worker LocalCluster) and facefit personalize, same options."""
-    manifest = write_csv(tmp_path / "people.csv", shared_data)
+    """facefit batch (its own 2-worker LocalCluster) and facefit personalize, same options;
+    the manifest's neutral column is personalize's --neutral."""
+    manifest = write_csv(tmp_path / "people.csv", shared_data, neutral={"p011": "none"})
     runner = CliRunner()
     batch = runner.invoke(app, ["batch", str(manifest), "-o", str(tmp_path / "batch"),
                                 "--workers", "2", "--subdivide", "0"])
@@ -227,7 +230,7 @@ def test_cli_batch_writes_what_personalize_writes(shared_data, tmp_path):
     for s in scans:
         args += ["--landmarks", str(shared_data / folder / f"{s}.lmk68.txt")]
     single = runner.invoke(app, ["personalize", *args, "-o", str(tmp_path / "single"),
-                                 "--subdivide", "0"])
+                                 "--subdivide", "0", "--neutral", "none"])
     assert single.exit_code == 0, single.output
     a, b = tmp_path / "batch" / "p011", tmp_path / "single"
     files = sorted(p.relative_to(a).as_posix() for p in a.rglob("*"))
@@ -247,6 +250,7 @@ def test_cli_batch_writes_what_personalize_writes(shared_data, tmp_path):
         np.testing.assert_array_equal(mx.faces, my.faces)
     rx = dict(_numbers(json.loads((a / "report.json").read_text())))
     ry = dict(_numbers(json.loads((b / "report.json").read_text())))
+    assert not any(k.endswith("/designated_neutral") and v for k, v in rx.items())
     assert rx.keys() == ry.keys()
     for key, value in rx.items():
         if isinstance(value, float):

@@ -45,6 +45,7 @@ import os
 import re
 import resource
 import socket
+import sys
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -62,7 +63,7 @@ from facefit._atomic import (
     read_manifest,
     remove_stale_temporaries,
 )
-from facefit.errors import FacefitError, FileFormatError, InvalidInputError
+from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +79,8 @@ BATCH_JSON, BATCH_CSV, INDEX_HTML, THUMBNAILS = ("batch.json", "batch.csv", "ind
 #: Columns of ``batch.csv`` (and keys of each row ``personalize_many`` returns).
 TABLE_COLUMNS = ("person", "status", "error", "seconds", "attempts", "scans",
                  "generic_rms_mm", "personalized_rms_mm", "personalized_median_mm",
-                 "worst_scan", "worst_personalized_rms_mm", "peak_rss_mb", "worker")
+                 "worst_scan", "worst_personalized_rms_mm", "warnings", "peak_rss_mb",
+                 "worker")
 #: Environment of the worker processes of a local cluster: one thread for BLAS, OpenMP
 #: (CHOLMOD) and libigl, so that N workers use N cores.
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
@@ -275,17 +277,32 @@ def _cached_model(name: str):
     return load_model(name)
 
 
-def _peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (MB; ``ru_maxrss`` is in kB on Linux)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (MB).
+
+    Linux: ``VmHWM`` of ``/proc/self/status``, the peak of this process image
+    (``ru_maxrss`` would also count the process that spawned it, which a worker started by
+    fork and exec inherits); elsewhere ``ru_maxrss`` (kB on Linux, bytes on macOS).
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1024.0 / (1024.0 if sys.platform == "darwin" else 1.0)
 
 
 def personalize_person(person: Person, folder: str, *, model: str = "default",
-                       overwrite: bool = False, options: dict | None = None) -> dict:
+                       overwrite: bool = False, strict: bool = False,
+                       options: dict | None = None) -> dict:
     """Personalise one person into ``folder`` as ``facefit personalize -o folder`` does.
 
     This is the task each Dask worker runs. Errors about the input (and any other
-    exception) are returned, not raised, so they are recorded and not retried.
+    exception) are returned, not raised, so they are recorded and not retried. ``strict``:
+    a personalisation with warnings (implausible fits) fails and writes nothing.
 
     Returns
     -------
@@ -312,6 +329,9 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
         with threadpool_limits(limits=1):
             result = personalize(face_model, list(person.scans), marks, units=person.units,
                                  neutral=person.neutral, **options)
+            if strict and result.warnings:
+                raise FittingError(f"strict: {len(result.warnings)} implausible fit(s), "
+                                   f"nothing written; first: {result.warnings[0]}")
             attach_landmarks(result, marks)
             write_personalization(result, target)
     except FacefitError as exc:
@@ -320,7 +340,7 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
         log.exception("personalising %s failed", person.name)
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     return {"status": status, "error": error, "seconds": time.perf_counter() - started,
-            "peak_rss_mb": _peak_rss_mb(), "worker": f"{socket.gethostname()}:{os.getpid()}"}
+            "peak_rss_mb": peak_rss_mb(), "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
 # ------------------------------------------------------------------------------ results
@@ -345,12 +365,13 @@ def _read_report(folder: Path) -> dict | None:
 
 
 def finished_report(folder: str | PathLike, person: Person, *, model_name: str,
-                    options: dict) -> dict | None:
+                    options: dict, strict: bool = False) -> dict | None:
     """``report.json`` of ``folder`` when it holds a complete personalisation of ``person``
     with the same model and options, else ``None``.
 
     Complete: its manifest lists ``report.json`` and every listed file is there, and
-    ``report.json`` parses, is a facefit report, and names the person's scans in order.
+    ``report.json`` parses, is a facefit report, and names the person's scans in order
+    (and, when ``strict``, has no warnings).
     """
     folder = Path(folder)
     manifest = read_manifest(folder)
@@ -369,12 +390,15 @@ def finished_report(folder: str | PathLike, person: Person, *, model_name: str,
         return None
     if paths != [Path(s) for s in person.scans] or not same_model or not same_options:
         return None
+    if strict and report.get("warnings"):
+        return None
     return report
 
 
 def headline_metrics(report: dict) -> dict:
     """Per-person figures for ``batch.csv`` from a ``report.json`` (means over the scans of
-    the fit→scan distances, in mm; the worst scan by personalised RMS)."""
+    the fit→scan distances, in mm; the worst scan by personalised RMS; the number of
+    warnings about implausible fits)."""
     scans = report["scans"]
 
     def mean(label, key):
@@ -385,7 +409,8 @@ def headline_metrics(report: dict) -> dict:
             "personalized_rms_mm": mean("personalized", "rms"),
             "personalized_median_mm": mean("personalized", "median"),
             "worst_scan": worst["name"],
-            "worst_personalized_rms_mm": round(worst["personalized"]["fit_to_scan"]["rms"], 4)}
+            "worst_personalized_rms_mm": round(worst["personalized"]["fit_to_scan"]["rms"], 4),
+            "warnings": len(report.get("warnings") or [])}
 
 
 _DATA_URI = re.compile(rb'src="data:image/png;base64,([A-Za-z0-9+/=]+)"')
@@ -435,7 +460,7 @@ def _format_cell(value) -> str:
 def render_index(rows: list[dict], *, title: str, thumbnails: set[str]) -> str:
     """``index.html``: one row per person, linking its report, with its thumbnail."""
     head = ("person", "status", "scans", "generic RMS (mm)", "personalised RMS (mm)",
-            "worst scan", "time (s)", "error")
+            "worst scan", "warnings", "time (s)", "error")
     cells = []
     for row in rows:
         name = row["person"]
@@ -453,7 +478,8 @@ def render_index(rows: list[dict], *, title: str, thumbnails: set[str]) -> str:
         values = [person, html.escape(row["status"]), _format_cell(row.get("scans")),
                   _format_cell(row.get("generic_rms_mm")),
                   _format_cell(row.get("personalized_rms_mm")), worst,
-                  _format_cell(row.get("seconds")), html.escape(row.get("error") or "")]
+                  _format_cell(row.get("warnings")), _format_cell(row.get("seconds")),
+                  html.escape(row.get("error") or "")]
         cells.append(f'<tr class="{html.escape(row["status"])}"><td>{picture}</td>'
                      + "".join(f"<td>{v}</td>" for v in values) + "</tr>")
     counts = _counts(rows)
@@ -625,7 +651,7 @@ BatchProgress = Callable[[dict], None]
 def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | PathLike,
                      client=None, *, model: str = "default", units: str = "auto",
                      neutral: str | None = "auto", workers: int | None = None,
-                     retries: int = 2, overwrite: bool = False,
+                     retries: int = 2, overwrite: bool = False, strict: bool = False,
                      progress: BatchProgress | None = None, **options) -> list[dict]:
     """Personalise every person of ``manifest`` into ``out/<person>/``, one Dask task each.
 
@@ -655,6 +681,8 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
     overwrite : bool
         Also write into an ``out`` (and person folders) that facefit did not create; only
         facefit's files are replaced.
+    strict : bool
+        A person whose fits look implausible (warnings) fails and gets no folder.
     progress : callable, optional
         ``progress(counts)`` while the batch runs (see :data:`BatchProgress`).
     **options
@@ -698,7 +726,7 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
     todo: list[Person] = []
     for person in people:
         report = finished_report(out / person.name, person, model_name=face_model.name,
-                                 options=options)
+                                 options=options, strict=strict)
         if report is None:
             todo.append(person)
             continue
@@ -711,7 +739,8 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
              len(people) - len(todo), len(todo))
     header = {"facefit_batch": 1,
               "manifest": str(manifest) if isinstance(manifest, str | PathLike) else None,
-              "model": str(model), "options": _options_record(options), "started": _now()}
+              "model": str(model), "options": _options_record(options), "strict": strict,
+              "started": _now()}
 
     def table() -> list[dict]:
         return [rows[p.name] for p in people]
@@ -742,7 +771,8 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
         # the cluster first: an unreachable scheduler leaves no output behind
         with _terminate_as_exception(), _client(client, workers=n_workers) as dask_client:
             _run(dask_client, todo, rows, prepare(), table, model=str(model),
-                 overwrite=overwrite, options=options, retries=retries, progress=progress)
+                 overwrite=overwrite, strict=strict, options=options, retries=retries,
+                 progress=progress)
     finally:
         # after a local cluster is closed its killed workers' temporary folders can go
         if out.is_dir():
@@ -758,7 +788,7 @@ def _progress_counts(rows: dict[str, dict], *, running: int) -> dict:
 
 
 def _run(client, todo: list[Person], rows: dict, folder: _BatchFolder, table,
-         *, model: str, overwrite: bool, options: dict, retries: int,
+         *, model: str, overwrite: bool, strict: bool, options: dict, retries: int,
          progress: BatchProgress | None) -> None:
     """Submit one task per person, collect them, retry those whose worker died."""
     from distributed import wait
@@ -772,8 +802,8 @@ def _run(client, todo: list[Person], rows: dict, folder: _BatchFolder, table,
         row["attempts"] += 1
         key = f"personalize-{person.name}-{tag}-{row['attempts']}"
         future = client.submit(personalize_person, person, str(out / person.name),
-                               model=model, overwrite=overwrite, options=options,
-                               key=key, pure=False)
+                               model=model, overwrite=overwrite, strict=strict,
+                               options=options, key=key, pure=False)
         futures[future] = person
 
     def running() -> int:

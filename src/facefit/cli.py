@@ -470,6 +470,8 @@ def batch_command(
     model: PersonalizeModel = "default",
     units: PersonalizeUnits = "auto",
     subdivide: PersonalizeSubdivide = 1,
+    neutral: NeutralScan = "auto",
+    strict: Strict = False,
     overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
@@ -478,6 +480,7 @@ def batch_command(
     OUT/<person>/ is what facefit personalize -o writes; OUT/batch.csv and batch.json hold
     each person's status, error, time and fit figures, OUT/index.html links the reports.
     A finished person is skipped on rerun. Exit status 1 when any person failed.
+    --units and --neutral apply to people whose manifest rows give none.
     """
     from facefit.batch import BATCH_CSV, INDEX_HTML, personalize_many
 
@@ -498,9 +501,11 @@ def batch_command(
     _check_model_argument(model)
     try:
         with _BatchProgress() as progress:
-            rows = personalize_many(manifest, output, scheduler, model=model, units=units,
-                                    workers=workers, retries=retries, overwrite=overwrite,
-                                    progress=progress, subdivide=subdivide)
+            rows = personalize_many(
+                manifest, output, scheduler, model=model, units=units,
+                neutral=None if neutral.lower() == "none" else neutral, workers=workers,
+                retries=retries, overwrite=overwrite, strict=strict, progress=progress,
+                subdivide=subdivide)
     except KeyboardInterrupt:
         console.print(f"interrupted: the people still running were cancelled; finished ones "
                       f"are in {escape(str(output))}; rerun the same command to resume",

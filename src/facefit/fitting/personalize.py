@@ -182,7 +182,7 @@ class PersonalizeOptions(KeywordOptions):
     offset_weight: float = 1e-3
     coverage_weight: float = 1.0
     landmark_weight: float = 20.0
-    landmark_floor: float = 0.1
+    landmark_floor: float = 0.05
     max_distance: tuple[float, float] = (30.0, 3.0)
     median_factor: float = 3.0
     max_angle_deg: float = 60.0

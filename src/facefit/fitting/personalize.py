@@ -648,6 +648,14 @@ class _Fitter:
             priors = self._priors(it, identity, current)
             energy = joint_energy(data, priors, identity, current)
             step = joint_step(data, priors, identity, current, [s.pose for s in self.states])
+            if not (np.all(np.isfinite(step.identity)) and np.all(np.isfinite(
+                    step.expressions)) and all(np.all(np.isfinite(m.matrix))
+                                               for m in step.motions)):
+                # only degenerate input gets here (e.g. scans of coincident points)
+                raise FittingError(
+                    f"{', '.join(str(s.scan.path or s.name) for s in self.states)}: the fit "
+                    f"diverged ({label}, iteration {it + 1}); the scans do not constrain the "
+                    f"model — check that they are faces in the given units")
             identity = step.identity
             for state, psi, motion in zip(self.states, step.expressions, step.motions,
                                           strict=True):

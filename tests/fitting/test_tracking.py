@@ -342,3 +342,29 @@ def test_a_frame_of_another_face_is_flagged_not_hidden(model, tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["warnings"] == result.warnings
     assert report["frames"][0]["warnings"] == result.warnings
+
+
+def test_cloud_frames_give_what_their_full_normals_and_rims_give(model, tmp_path):
+    """Cloud frames read from files have their normals and rims computed only where the
+    face lands (and ahead, in a second thread, for the next frame): the same fit, bit for
+    bit, as frames that carry every point's normal and rim flag."""
+    truth, poses = drift_sequence(4)
+    paths, eager = [], []
+    for k, (psi, pose) in enumerate(zip(truth, poses, strict=True)):
+        vertices = make_frame(model, psi, pose, cloud=True, noise_mm=0.05, seed=k).vertices
+        paths.append(tmp_path / f"f{k}.xyz")
+        np.savetxt(paths[-1], vertices, fmt="%.17g")
+        full = Scan.from_arrays(vertices)
+        eager.append(Scan(vertices=full.vertices, faces=full.faces, normals=full.normals,
+                          boundary_vertices=full.boundary_vertices, path=paths[-1]))
+        assert eager[-1].neighbourhoods is None
+    lazy = track(model, paths, units="mm")
+    reference = track(model, eager)
+    assert [f.metrics["reinitialised"] for f in lazy.frames] == [True, False, False, False]
+    for a, b in zip(lazy.frames, reference.frames, strict=True):
+        np.testing.assert_array_equal(a.expression, b.expression)
+        np.testing.assert_array_equal(a.pose.matrix, b.pose.matrix)
+        assert a.metrics["fit_to_scan"] == b.metrics["fit_to_scan"]
+    # a warm frame asked for the normals of the points near the face only
+    cloud = lazy.frames[-1].scan.neighbourhoods
+    assert 0 < np.count_nonzero(cloud._known) < 0.8 * len(cloud)

@@ -174,3 +174,23 @@ def test_locate_and_moved_agree_with_a_fresh_full_query():
     assert index.moved(bent).vertices is not index.vertices
     with pytest.raises(InvalidInputError, match="moved"):
         index.moved(bent[:-1])
+
+
+def test_cloud_index_computes_normals_only_for_the_points_it_returns():
+    from facefit.geometry.scan import Scan
+
+    rng = np.random.default_rng(7)
+    points = rng.normal(size=(4000, 3)) * np.array([60.0, 70.0, 3.0])
+    scan = Scan.from_arrays(points)
+    lazy = ClosestPoints.from_scan(scan)
+    assert lazy.kdtree is scan.neighbourhoods.tree  # one tree per cloud
+    queries = points[rng.choice(len(points), 300)] + rng.normal(scale=0.5, size=(300, 3))
+    got = lazy.query(queries)
+    assert np.count_nonzero(scan.neighbourhoods._known) == len(np.unique(got.vertex_index))
+    full = ClosestPoints(points, None, normals=scan.normals,
+                         boundary_vertices=scan.boundary_vertices)
+    expected = full.query(queries)
+    for key, value in expected.__dict__.items():
+        np.testing.assert_array_equal(getattr(got, key), value, err_msg=key)
+    np.testing.assert_array_equal(lazy.normals, full.normals)
+    np.testing.assert_array_equal(lazy.boundary_vertices, full.boundary_vertices)

@@ -223,3 +223,75 @@ def test_point_cloud_normals_in_the_file_are_kept(tmp_path):
         assert scan.is_point_cloud
         # float32 in the PLY: 1e-6 relative
         np.testing.assert_allclose(scan.normals, normals, atol=1e-5)
+
+
+def test_binary_ply_cloud_normals_are_kept(tmp_path):
+    """A binary PLY's normals come out of trimesh as a structured array, not a dict."""
+    from facefit.geometry.scan import load_scan
+
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(300, 3)) * np.array([60.0, 80.0, 5.0])
+    normals = rng.normal(size=(300, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    trimesh.Trimesh(points, np.zeros((0, 3), int), vertex_normals=normals,
+                    process=False).export(tmp_path / "cloud.ply")
+    scan = load_scan(tmp_path / "cloud.ply", units="mm")
+    assert scan.is_point_cloud
+    np.testing.assert_allclose(scan.normals, normals, atol=1e-6)  # float32 in the file
+
+
+def _sampled_cap(n: int = 3000, seed: int = 6) -> np.ndarray:
+    """Points on a bumpy spherical cap (mm): a face-like open surface with a rim."""
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=(n, 3))
+    direction[:, 2] = np.abs(direction[:, 2]) + 0.8
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    radius = 90.0 + 3.0 * np.sin(4 * direction[:, 0]) * np.cos(3 * direction[:, 1])
+    return direction * radius[:, None]
+
+
+def test_cloud_normals_and_rims_on_demand_equal_the_whole_cloud_ones():
+    from scipy.spatial import cKDTree
+
+    from facefit.geometry.scan import CloudNeighbourhoods, cloud_boundary_mask
+
+    points = _sampled_cap()
+    neighbours = cKDTree(points).query(points, k=16)
+    normals = estimate_point_normals(points, neighbours=neighbours)
+    rim = cloud_boundary_mask(points, normals, neighbours=neighbours)
+    assert 0 < rim.sum() < 0.3 * len(points)
+    cloud = CloudNeighbourhoods(points)
+    ids = np.random.default_rng(0).choice(len(points), 500)
+    # per point, in any order and batch: exactly the whole-cloud values
+    np.testing.assert_array_equal(cloud.normals_at(ids), normals[ids])
+    np.testing.assert_array_equal(cloud.rim_at(ids), rim[ids])
+    assert np.count_nonzero(cloud._known) == len(np.unique(ids))
+    np.testing.assert_array_equal(cloud.normals, normals)
+    np.testing.assert_array_equal(cloud.rim, rim)
+    # normals that came with the cloud are kept (normalised); the rims use them
+    given = CloudNeighbourhoods(points, normals=3.0 * normals)
+    np.testing.assert_allclose(given.normals_at(ids), normals[ids], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(
+        given.rim, cloud_boundary_mask(points, given.given_normals, neighbours=neighbours))
+
+
+def test_a_cloud_scan_computes_normals_on_first_use_and_pickles():
+    import pickle
+
+    points = _sampled_cap()
+    scan = Scan.from_arrays(points)
+    cloud = scan.own_neighbourhoods()
+    assert cloud is not None and not cloud._known.any()
+    normals, rim = scan.normals, scan.boundary_vertices  # computed here, all of them
+    assert cloud._known.all() and normals.shape == points.shape and rim.shape == (3000,)
+    np.testing.assert_array_equal(normals, estimate_point_normals(points))
+    back = pickle.loads(pickle.dumps(scan))
+    np.testing.assert_array_equal(back.normals, normals)
+    assert back.own_neighbourhoods() is not None
+    # replaced data no longer matches the neighbourhoods: they are not used for it
+    scan.normals = -normals
+    assert scan.own_neighbourhoods() is None
+    moved = Scan(vertices=points + 1.0, faces=scan.faces, normals=normals,
+                 neighbourhoods=cloud)
+    assert moved.own_neighbourhoods() is None
+    assert Scan(vertices=points, faces=scan.faces, normals=normals).boundary_vertices.size == 0

@@ -20,6 +20,7 @@ import glob
 import logging
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from os import PathLike
 from pathlib import Path
 
@@ -265,54 +266,87 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
     warnings: list[str] = []
     pose: Similarity | None = None
     psi = model.expression_vector()
-    for k, source in enumerate(sources):
-        t0 = time.perf_counter()
-        scan = source if isinstance(source, Scan) else load_scan(source, units=units)
-        name = scan.path.stem if scan.path is not None else f"frame{k:05d}"
-        where = scan.path or name
-        check_scan_size(scan, model, str(where))
-        index = ClosestPoints.from_scan(scan)
-        frame_landmarks = _landmarks_for(landmarks, k)
-        result = None
-        if pose is not None and frame_landmarks is None:
-            result = fitter.fit(index, scan, pose, psi, psi, opts.iterations)
-        # a warm start must fit well on most of the face, else the frame starts afresh
-        reinitialised = result is None or not _plausible(result, opts.warm_start_max_median)
-        if reinitialised:
-            starts = _initial_frame_poses(model, scan, frame_landmarks, index, opts.fit_scale)
-            # a fresh start is a new take: no temporal pull towards the previous frame
-            fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations)
-            if result is None or fresh.score < result.score:
-                result = fresh
-        if not (result.median <= MAX_MEDIAN_MM and result.accepted >= MIN_ACCEPTED):
-            raise FittingError(
-                f"{where}: the model does not fit this frame (median distance "
-                f"{result.median:.2f} mm, {result.accepted:.0%} of the face matched; need ≤ "
-                f"{MAX_MEDIAN_MM} mm and ≥ {MIN_ACCEPTED:.0%}); is it a face, in the given "
-                f"units?")
-        frame_warnings = []
-        if not _plausible(result, PLAUSIBLE_MEDIAN_MM):
-            frame_warnings.append(
-                f"{where}: implausible fit (median distance {result.median:.2f} mm, "
-                f"{result.accepted:.0%} of the face matched; a good fit is under "
-                f"{PLAUSIBLE_MEDIAN_MM} mm on ≥ {PLAUSIBLE_ACCEPTED:.0%}); check the frame")
-            for message in frame_warnings:
-                log.warning("%s", message)
-        warnings.extend(frame_warnings)
-        pose, psi = result.pose, result.expression
-        vertices = fitter.instance(psi)
-        # on the data subset: the summary of what was fitted, at a quarter of the queries
-        errors = fit_to_scan_distances(index, pose.apply(vertices[fitter.subset]),
-                                       fitter.sub_candidates)
-        fits.append(FrameFit(name, scan, pose, psi.copy(), vertices, {
-            "fit_to_scan": distance_summary(errors), "reinitialised": reinitialised,
-            "seconds": time.perf_counter() - t0}, frame_warnings))
-        log.debug("%s: median %.3f mm (%s)", name, result.median,
-                  "re-initialised" if reinitialised else "warm start")
-        if progress:
-            progress("tracking", k + 1, len(sources))
+    # Frame k + 1 is read and indexed by a second thread while frame k is fitted (the
+    # file parsing, KD-tree and neighbour searches release the GIL), together with the
+    # normals and rims of the cloud points where frame k's warm start puts the face.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-frames") as reader:
+        ahead = reader.submit(_prepare_frame, sources[0], units, None)
+        for k in range(len(sources)):
+            t0 = time.perf_counter()
+            scan, index = ahead.result()
+            if k + 1 < len(sources):
+                hint = (None if pose is None
+                        else pose.apply(fitter.sub_base + fitter.sub_jacobian @ psi))
+                ahead = reader.submit(_prepare_frame, sources[k + 1], units, hint)
+            pose, psi = _track_frame(k, scan, index, t0, model, fitter, opts, landmarks,
+                                     pose, psi, fits, warnings)
+            if progress:
+                progress("tracking", k + 1, len(sources))
     return TrackingResult(fits, list(model.expression_names), model.faces, opts,
                           time.perf_counter() - t_start, warnings, fitter.candidates)
+
+
+def _prepare_frame(source: Scan | Path, units: str, hint: np.ndarray | None
+                   ) -> tuple[Scan, ClosestPoints]:
+    """A frame read (unless given as a Scan) and indexed; for a point cloud, the normals
+    and rims of the points closest to ``hint`` ``(S, 3)`` (where the face is expected, scan
+    frame, mm) computed ahead (the fit computes any others it needs: same values)."""
+    scan = source if isinstance(source, Scan) else load_scan(source, units=units)
+    index = ClosestPoints.from_scan(scan)
+    cloud = scan.own_neighbourhoods() if scan.is_point_cloud else None
+    if hint is not None and cloud is not None and np.all(np.isfinite(hint)):
+        cloud.ensure(index.nearest_vertex(hint)[1])
+    return scan, index
+
+
+def _track_frame(k: int, scan: Scan, index: ClosestPoints, t0: float, model: FaceModel,
+                 fitter: FrameFitter, opts: TrackOptions, landmarks, pose: Similarity | None,
+                 psi: np.ndarray, fits: list[FrameFit], warnings: list[str]
+                 ) -> tuple[Similarity, np.ndarray]:
+    """Fit frame ``k`` from the previous ``pose`` and ``psi`` (``pose`` None: the first
+    frame); appends its :class:`FrameFit` to ``fits`` and its warnings to ``warnings`` and
+    returns the pose and expression the next frame starts from."""
+    name = scan.path.stem if scan.path is not None else f"frame{k:05d}"
+    where = scan.path or name
+    check_scan_size(scan, model, str(where))
+    frame_landmarks = _landmarks_for(landmarks, k)
+    result = None
+    if pose is not None and frame_landmarks is None:
+        result = fitter.fit(index, scan, pose, psi, psi, opts.iterations)
+    # a warm start must fit well on most of the face, else the frame starts afresh
+    reinitialised = result is None or not _plausible(result, opts.warm_start_max_median)
+    if reinitialised:
+        starts = _initial_frame_poses(model, scan, frame_landmarks, index, opts.fit_scale)
+        # a fresh start is a new take: no temporal pull towards the previous frame
+        fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations)
+        if result is None or fresh.score < result.score:
+            result = fresh
+    if not (result.median <= MAX_MEDIAN_MM and result.accepted >= MIN_ACCEPTED):
+        raise FittingError(
+            f"{where}: the model does not fit this frame (median distance "
+            f"{result.median:.2f} mm, {result.accepted:.0%} of the face matched; need ≤ "
+            f"{MAX_MEDIAN_MM} mm and ≥ {MIN_ACCEPTED:.0%}); is it a face, in the given "
+            f"units?")
+    frame_warnings = []
+    if not _plausible(result, PLAUSIBLE_MEDIAN_MM):
+        frame_warnings.append(
+            f"{where}: implausible fit (median distance {result.median:.2f} mm, "
+            f"{result.accepted:.0%} of the face matched; a good fit is under "
+            f"{PLAUSIBLE_MEDIAN_MM} mm on ≥ {PLAUSIBLE_ACCEPTED:.0%}); check the frame")
+        for message in frame_warnings:
+            log.warning("%s", message)
+    warnings.extend(frame_warnings)
+    pose, psi = result.pose, result.expression
+    vertices = fitter.instance(psi)
+    # on the data subset: the summary of what was fitted, at a quarter of the queries
+    errors = fit_to_scan_distances(index, pose.apply(vertices[fitter.subset]),
+                                   fitter.sub_candidates)
+    fits.append(FrameFit(name, scan, pose, psi.copy(), vertices, {
+        "fit_to_scan": distance_summary(errors), "reinitialised": reinitialised,
+        "seconds": time.perf_counter() - t0}, frame_warnings))
+    log.debug("%s: median %.3f mm (%s)", name, result.median,
+              "re-initialised" if reinitialised else "warm start")
+    return pose, psi
 
 
 def _plausible(result, max_median: float) -> bool:

@@ -16,7 +16,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facefit.errors import InvalidInputError
-from facefit.geometry.scan import boundary_vertex_mask, edge_use_counts, estimate_point_normals
+from facefit.geometry.scan import (
+    CloudNeighbourhoods,
+    boundary_vertex_mask,
+    edge_use_counts,
+    estimate_point_normals,
+)
 
 __all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
 
@@ -81,6 +86,10 @@ class ClosestPoints:
         whose triangle normals follow the winding.
     boundary_vertices : (V,) bool, optional
         Border vertices; computed from the triangles for meshes, none for clouds unless given.
+    neighbourhoods : CloudNeighbourhoods, optional
+        For a point cloud (over these ``vertices``): the source of the normals and the
+        border flags, which are then computed only for the points queries return (its
+        KD-tree is shared). Overrides ``normals`` and ``boundary_vertices``.
     """
 
     def __init__(
@@ -90,6 +99,7 @@ class ClosestPoints:
         *,
         normals: np.ndarray | None = None,
         boundary_vertices: np.ndarray | None = None,
+        neighbourhoods: CloudNeighbourhoods | None = None,
     ) -> None:
         v = np.ascontiguousarray(vertices, dtype=np.float64)
         if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
@@ -102,6 +112,16 @@ class ClosestPoints:
             raise InvalidInputError("face indices out of range")
         self.vertices = v
         self.faces = f
+        self._cloud = None
+        if neighbourhoods is not None and not len(f):
+            if neighbourhoods.points.shape != v.shape:
+                raise InvalidInputError(f"neighbourhoods of {len(neighbourhoods)} points for "
+                                        f"{len(v)} vertices")
+            self._tree = None
+            self._cloud = neighbourhoods
+            self.__dict__["kdtree"] = neighbourhoods.tree
+            self._normals = self._boundary = None
+            return
         if len(f):
             self._index_triangles()
             self.normals = None
@@ -117,13 +137,46 @@ class ClosestPoints:
             n = np.asarray(normals, dtype=np.float64)
             if n.shape != v.shape:
                 raise InvalidInputError(f"normals must be {v.shape}, got {n.shape}")
-            self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            self.normals = _unit(n)
             if boundary_vertices is None:
                 boundary_vertices = np.zeros(len(v), dtype=bool)
         bv = np.asarray(boundary_vertices, dtype=bool)
         if bv.shape != (len(v),):
             raise InvalidInputError(f"boundary_vertices must be ({len(v)},), got {bv.shape}")
         self.boundary_vertices = bv
+
+    @property
+    def normals(self) -> np.ndarray | None:
+        """Unit vertex normals ``(V, 3)`` of a point cloud (``None`` for a mesh)."""
+        if self._normals is None and self._cloud is not None:
+            self._normals = _unit(self._cloud.normals)
+        return self._normals
+
+    @normals.setter
+    def normals(self, value) -> None:
+        self._normals = value
+
+    @property
+    def boundary_vertices(self) -> np.ndarray:
+        """``(V,)`` bool: border vertices (a cloud's rim points)."""
+        if self._boundary is None and self._cloud is not None:
+            self._boundary = self._cloud.rim
+        return self._boundary
+
+    @boundary_vertices.setter
+    def boundary_vertices(self, value) -> None:
+        self._boundary = value
+
+    def _cloud_normals(self, ids: np.ndarray) -> np.ndarray:
+        """Unit normals ``(Q, 3)`` of cloud points ``ids``, computed only for those."""
+        if self._cloud is None or self._normals is not None:
+            return self.normals[ids]
+        return _unit(self._cloud.normals_at(ids))
+
+    def _cloud_border(self, ids: np.ndarray) -> np.ndarray:
+        if self._cloud is None or self._boundary is not None:
+            return self.boundary_vertices[ids]
+        return self._cloud.rim_at(ids)
 
     def _index_triangles(self) -> None:
         """AABB tree and unit face normals of the current vertex positions."""
@@ -165,7 +218,11 @@ class ClosestPoints:
 
     @classmethod
     def from_scan(cls, scan) -> ClosestPoints:
-        """Index a :class:`facefit.geometry.scan.Scan` (keeps its normals and borders)."""
+        """Index a :class:`facefit.geometry.scan.Scan` (keeps its normals and borders; a
+        cloud's are computed only where queries land, see :class:`CloudNeighbourhoods`)."""
+        cloud = scan.own_neighbourhoods() if scan.is_point_cloud else None
+        if cloud is not None:
+            return cls(scan.vertices, scan.faces, neighbourhoods=cloud)
         border = scan.boundary_vertices
         return cls(
             scan.vertices,
@@ -262,7 +319,7 @@ class ClosestPoints:
         vidx = vidx.astype(np.int64)
         tm = self.vertices[vidx]
         if self._tree is None:
-            n = self.normals[vidx]
+            n = self._cloud_normals(vidx)
             offset = np.einsum("ij,ij->i", q - tm, n)
             return ClosestPointResult(
                 vertex_index=vidx,
@@ -272,7 +329,7 @@ class ClosestPoints:
                 barycentric=np.tile([1.0, 0.0, 0.0], (len(q), 1)),
                 plane_point=q - offset[:, None] * n,
                 normal=n,
-                on_boundary=self.boundary_vertices[vidx],
+                on_boundary=self._cloud_border(vidx),
                 distance=np.linalg.norm(q - tm, axis=1),
             )
         sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
@@ -327,6 +384,11 @@ def paper_distance(
     d_plane = np.einsum("ij,ij->i", q - result.plane_point, q - result.plane_point)
     use_plane = d_plane < d_vertex
     return np.where(use_plane, d_plane, d_vertex), use_plane
+
+
+def _unit(n: np.ndarray) -> np.ndarray:
+    """Rows of ``n`` ``(Q, 3)`` scaled to unit length (zero rows stay zero)."""
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def _workers(n: int) -> int:

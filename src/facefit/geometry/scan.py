@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import logging
+import threading
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -24,6 +25,7 @@ from facefit.errors import FileFormatError, InvalidInputError
 
 __all__ = [
     "UNIT_TO_MM",
+    "CloudNeighbourhoods",
     "Scan",
     "boundary_vertex_mask",
     "estimate_point_normals",
@@ -51,6 +53,36 @@ MESH_SUFFIXES = {".ply", ".obj", ".stl", ".off", ".glb", ".gltf"}
 CLOUD_SUFFIXES = {".xyz", ".pts", ".txt"}
 
 
+class _CloudAttribute:
+    """``Scan.normals`` / ``Scan.boundary_vertices``: the array given, or for a point cloud
+    built with :class:`CloudNeighbourhoods` and none given, computed from it on first use
+    (so tracking, which needs them only where the model lands, never computes them all)."""
+
+    def __init__(self, kind: str, *, required: bool):
+        self.kind, self.required = kind, required
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.private = "_" + name
+
+    def __get__(self, scan, owner=None):
+        if scan is None:  # the dataclass asks for the field's default
+            if self.required:
+                raise AttributeError(self.private[1:])
+            return None
+        value = scan.__dict__.get(self.private)
+        if value is None:
+            cloud = scan.__dict__.get("neighbourhoods")
+            if cloud is not None:
+                value = cloud.normals if self.kind == "normals" else cloud.rim
+                scan.__dict__[self.private] = value
+            elif not self.required:  # no border known
+                value = scan.__dict__[self.private] = np.zeros(0, dtype=bool)
+        return value
+
+    def __set__(self, scan, value) -> None:
+        scan.__dict__[self.private] = value
+
+
 @dataclass
 class Scan:
     """A scan in millimetres.
@@ -74,16 +106,24 @@ class Scan:
         Vertices on a border or hole edge (for clouds: points at the rim of the sampled area).
     source_indices : (V,) int64
         Index of each vertex in the file (vertices of dropped pieces are removed).
+    neighbourhoods : CloudNeighbourhoods or None
+        Point clouds read by :func:`load_scan` / :meth:`from_arrays`: the neighbour search
+        behind their normals and rim flags, which are computed per point on first use
+        (reading ``normals`` or ``boundary_vertices`` computes all of them; a
+        :class:`facefit.geometry.closest.ClosestPoints` index asks only for the points it
+        returns).
     """
 
     vertices: np.ndarray
     faces: np.ndarray
-    normals: np.ndarray
+    normals: np.ndarray = _CloudAttribute("normals", required=True)
     path: Path | None = None
     units: str = "mm"
     to_mm: float = 1.0
-    boundary_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    boundary_vertices: np.ndarray = _CloudAttribute("rim", required=False)
     source_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    neighbourhoods: CloudNeighbourhoods | None = field(default=None, repr=False,
+                                                       compare=False)
 
     @property
     def is_point_cloud(self) -> bool:
@@ -93,6 +133,20 @@ class Scan:
     @property
     def n_vertices(self) -> int:
         return len(self.vertices)
+
+    def own_neighbourhoods(self) -> CloudNeighbourhoods | None:
+        """:attr:`neighbourhoods` while they still describe this scan (its vertices, and
+        normals and borders not replaced since), else ``None``."""
+        cloud = self.neighbourhoods
+        if cloud is None or cloud.points is not self.vertices:
+            return None
+        normals, rim = self.__dict__.get("_normals"), self.__dict__.get("_boundary_vertices")
+        if normals is not None and normals is not cloud.given_normals and \
+                normals is not cloud._normals:
+            return None
+        if rim is not None and rim is not cloud._rim:
+            return None
+        return cloud
 
     @classmethod
     def from_arrays(
@@ -228,7 +282,10 @@ def _read_with_trimesh(path: Path, suffix: str
     normals = None
     if faces is None:
         raw = getattr(loaded, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
-        if isinstance(raw, dict) and all(k in raw for k in ("nx", "ny", "nz")):
+        # ASCII PLY: a dict of columns; binary PLY: a structured array
+        names = raw.keys() if isinstance(raw, dict) else getattr(
+            getattr(raw, "dtype", None), "names", None) or ()
+        if all(k in names for k in ("nx", "ny", "nz")):
             normals = np.column_stack([np.asarray(raw[k], np.float64).ravel()
                                        for k in ("nx", "ny", "nz")])
     return vertices, faces, normals
@@ -429,18 +486,17 @@ def _build_scan(
         f = _orient_outwards(v, f, where)
         normals = vertex_normals(v, f)
         boundary = boundary_vertex_mask(f, len(v))
+        cloud = None
     else:
-        # one neighbour query serves both the normals and the rim test
-        neighbours = cKDTree(v).query(v, k=min(16, len(v)), workers=-1)
-        if normals is None:
-            normals = estimate_point_normals(v, neighbours=neighbours)
-        else:
+        if normals is not None:
             normals = np.asarray(normals, dtype=np.float64)
             if normals.shape != v.shape:
                 raise InvalidInputError(f"{where}: normals must have shape {v.shape}, got "
                                         f"{normals.shape}")
-            normals = _normalise(normals)
-        boundary = cloud_boundary_mask(v, normals, neighbours=neighbours)
+        # one neighbour query per point serves both its normal and its rim test, made when
+        # the point is first asked for
+        cloud = CloudNeighbourhoods(v, normals=normals)
+        v, normals, boundary = cloud.points, cloud.given_normals, None
     return Scan(
         vertices=v,
         faces=f,
@@ -450,6 +506,7 @@ def _build_scan(
         to_mm=to_mm,
         boundary_vertices=boundary,
         source_indices=source,
+        neighbourhoods=cloud,
     )
 
 
@@ -596,16 +653,134 @@ def estimate_point_normals(
     if neighbours is None:
         k = int(min(max(k, 3), len(p)))
         neighbours = cKDTree(p).query(p, k=k, workers=-1)
-    idx = neighbours[1]
-    nb = p[idx] - p[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb)
+    return _pca_normals(p, p, neighbours[1], viewpoint=viewpoint, centre=p.mean(0))
+
+
+def _pca_normals(points: np.ndarray, rows: np.ndarray, idx: np.ndarray, *,
+                 viewpoint: np.ndarray | None, centre: np.ndarray) -> np.ndarray:
+    """Unit PCA normals ``(M, 3)`` at ``rows`` ``(M, 3)`` from their neighbours' ids
+    ``idx`` ``(M, k)`` into ``points``, flipped to face ``viewpoint`` (else away from
+    ``centre``). Row by row, so any subset of points gets the values the whole cloud does."""
+    nb = points[idx].transpose(2, 0, 1)  # (3, M, k): contiguous per coordinate
+    nb = nb - nb.mean(axis=2, keepdims=True)
+    x, y, z = nb
+    xx, xy, xz = (np.einsum("nk,nk->n", x, c) for c in (x, y, z))
+    yy, yz, zz = np.einsum("nk,nk->n", y, y), np.einsum("nk,nk->n", y, z), \
+        np.einsum("nk,nk->n", z, z)
+    cov = np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1).reshape(-1, 3, 3)
     normals = smallest_eigenvectors(cov)
-    if viewpoint is not None:
-        flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - p) < 0
-    else:
-        flip = np.einsum("ij,ij->i", normals, p - p.mean(0)) < 0
-    normals[flip] *= -1.0
+    towards = (np.asarray(viewpoint, dtype=np.float64) - rows if viewpoint is not None
+               else rows - centre)
+    normals[np.einsum("ij,ij->i", normals, towards) < 0] *= -1.0
     return _normalise(normals)
+
+
+def _rim_flags(points: np.ndarray, rows: np.ndarray, normals: np.ndarray, dist: np.ndarray,
+               idx: np.ndarray) -> np.ndarray:
+    """:func:`cloud_boundary_mask` of ``rows`` ``(M, 3)`` with their unit normals and their
+    neighbours' distances and ids ``(M, k)``."""
+    offset = points[idx].mean(axis=1) - rows
+    offset -= np.einsum("ij,ij->i", offset, normals)[:, None] * normals
+    radius = dist[:, -1]
+    # Inside a uniformly sampled disc the neighbour centroid is ~0; at a straight rim it is
+    # 4/(3π) ≈ 0.42 of the neighbourhood radius. 0.25 separates the two with margin for noise.
+    return np.linalg.norm(offset, axis=1) > 0.25 * np.maximum(radius, 1e-12)
+
+
+#: Neighbours per point behind a point cloud's normals and rim flags.
+CLOUD_NEIGHBOURS = 16
+
+
+class CloudNeighbourhoods:
+    """A point cloud's ``k`` nearest neighbours per point, with the PCA normal and the rim
+    flag each gives, computed for the points asked for and kept.
+
+    A tracked 20k-point frame is only asked for the few thousand points the model's face
+    lands on, so the neighbour search and the PCA run on those; asking for all of them
+    gives exactly what :func:`estimate_point_normals` and :func:`cloud_boundary_mask`
+    compute for the whole cloud.
+
+    Parameters
+    ----------
+    points : (V, 3) float
+        The cloud (mm).
+    normals : (V, 3) float, optional
+        Normals that came with the cloud (normalised here); PCA normals otherwise.
+    k : int
+        Neighbours per point, itself included (at most ``V``).
+
+    Attributes
+    ----------
+    tree : scipy.spatial.cKDTree
+        Over ``points``; the closest-point index of the cloud shares it.
+    given_normals : (V, 3) float64 or None
+        The normals given, normalised.
+    """
+
+    def __init__(self, points: np.ndarray, *, normals: np.ndarray | None = None,
+                 k: int = CLOUD_NEIGHBOURS):
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        n = len(self.points)
+        self.k = int(min(k, n))
+        self.tree = cKDTree(self.points)
+        self.centre = self.points.mean(0)
+        self.given_normals = None if normals is None else _normalise(
+            np.asarray(normals, dtype=np.float64))
+        self._normals = (np.zeros((n, 3)) if self.given_normals is None
+                         else self.given_normals)
+        self._rim = np.zeros(n, dtype=bool)
+        self._known = np.zeros(n, dtype=bool)
+        self._lock = threading.Lock()  # tracking computes a frame's ahead in a thread
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def ensure(self, ids: np.ndarray) -> None:
+        """Compute the normals and rim flags of the points ``ids`` that lack them."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if self._known[ids].all():
+            return
+        with self._lock:
+            self._compute(np.unique(ids[~self._known[ids]]))
+
+    def _compute(self, todo: np.ndarray) -> None:
+        rows = self.points[todo]
+        dist, idx = self.tree.query(rows, k=self.k, workers=-1 if len(todo) >= 20_000 else 1)
+        dist, idx = dist.reshape(len(todo), -1), idx.reshape(len(todo), -1)
+        if self.given_normals is None:
+            self._normals[todo] = _pca_normals(self.points, rows, idx, viewpoint=None,
+                                               centre=self.centre)
+        self._rim[todo] = _rim_flags(self.points, rows, self._normals[todo], dist, idx)
+        self._known[todo] = True
+
+    def normals_at(self, ids: np.ndarray) -> np.ndarray:
+        """Unit normals ``(Q, 3)`` of the points ``ids`` ``(Q,)``."""
+        self.ensure(ids)
+        return self._normals[ids]
+
+    def rim_at(self, ids: np.ndarray) -> np.ndarray:
+        """``(Q,)`` bool: the points ``ids`` lie at the rim of the sampled surface."""
+        self.ensure(ids)
+        return self._rim[ids]
+
+    @property
+    def normals(self) -> np.ndarray:
+        """Unit normals ``(V, 3)`` of every point."""
+        self.ensure(np.arange(len(self.points)))
+        return self._normals
+
+    @property
+    def rim(self) -> np.ndarray:
+        """``(V,)`` bool rim flags of every point."""
+        self.ensure(np.arange(len(self.points)))
+        return self._rim
 
 
 def smallest_eigenvectors(matrices: np.ndarray) -> np.ndarray:
@@ -662,12 +837,7 @@ def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16,
         k = int(min(max(k, 4), len(p)))
         neighbours = cKDTree(p).query(p, k=k, workers=-1)
     dist, idx = neighbours
-    offset = p[idx].mean(axis=1) - p
-    offset -= np.einsum("ij,ij->i", offset, normals)[:, None] * normals
-    radius = dist[:, -1]
-    # Inside a uniformly sampled disc the neighbour centroid is ~0; at a straight rim it is
-    # 4/(3π) ≈ 0.42 of the neighbourhood radius. 0.25 separates the two with margin for noise.
-    return np.linalg.norm(offset, axis=1) > 0.25 * np.maximum(radius, 1e-12)
+    return _rim_flags(p, p, np.asarray(normals, dtype=np.float64), dist, idx)
 
 
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -1,9 +1,18 @@
-"""Exact Gauss–Newton / IRLS steps of the personalisation energy.
+"""The solver's building blocks, and the point-target reference solver.
 
-One outer iteration fixes the correspondences (targets ``c_k``, weights ``w_k``) and the
-IRLS weights ``ω_k`` of every scan ``k`` and linearises the model around the current
-coefficients, ``m_k ≈ o_k + B_k a_k + u`` with ``a_k = (θ, ψ_k)`` and ``B_k = [J_θ | J_ψ]``
-(for a linear model ``o_k = S`` and ``B_k = [U | V]`` exactly). The energy
+What the fit uses from here: :class:`Jacobians` (model Jacobians, possibly lifted from a
+coarse mesh), :class:`CoefficientBounds`, the bounded dense solve
+:func:`solve_bounded_quadratic` and the sparse Cholesky :func:`factor_spd`; the steps of
+personalisation and tracking are :mod:`facefit.fitting.joint` (point-to-plane, joint with
+the poses, ``U*`` along the normals) and :mod:`facefit.fitting.frame_fit`.
+
+The rest of this module is the earlier point-target formulation, kept as the reference the
+tests check the exact Schur and alternating pass-2 solves against (to be folded into the
+joint step's tests or removed with the layout rework). In it, one outer iteration fixes
+the correspondences (targets ``c_k``, weights ``w_k``) and the IRLS weights ``ω_k`` of
+every scan ``k`` and linearises the model around the current coefficients,
+``m_k ≈ o_k + B_k a_k + u`` with ``a_k = (θ, ψ_k)`` and ``B_k = [J_θ | J_ψ]`` (for a
+linear model ``o_k = S`` and ``B_k = [U | V]`` exactly). The energy
 
     Σ_k Σ_i w_ki ‖m_ki − c_ki‖² + ω_ki ‖(L(m_k − S))_i‖²  +  priors  +  μ ‖u‖²
 

@@ -6,9 +6,11 @@
   vertex ``i``, the closest scan vertex ``t_i`` or the projection ``p_i`` of ``m_i`` onto
   the plane of the closest scan triangle, whichever is nearer (``min(‖m−t‖², ‖m−p‖²)``),
   fixed for one outer iteration; ``w_i`` drops borders, outliers and masked regions;
-- the regulariser ``E_r = Σ_i Φ((L M − L S)_i)``, the Charbonnier penalty
-  ``Φ(x) = sqrt(‖x‖² + ε²)`` of the Laplacian detail deviation. It is minimised by IRLS:
-  around the current residuals ``r`` it is majorised by ``Σ_i ω_i/2 ‖(L(M − S))_i‖²`` plus a
+- the regulariser ``E_r = Σ_i Φ((L D)_i)``, the Charbonnier penalty
+  ``Φ(x) = sqrt(‖x‖² + ε²)`` of the Laplacian of a detail field ``D`` (the personalisation
+  applies it to ``U*``, the detail the model cannot express: ``L M_k − L M(θ, ψ_k)``; the
+  functions take any instance and reference, ``D = M − S``). It is minimised by IRLS:
+  around the current residuals ``r`` it is majorised by ``Σ_i ω_i/2 ‖(L D)_i‖²`` plus a
   constant, ``ω_i = 1 / Φ(r_i)``, which touches ``E_r`` and has the same gradient there.
 
 ``L`` is the cotangent Laplacian normalised per row (:func:`detail_operator`), so a detail

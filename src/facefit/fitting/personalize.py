@@ -1,16 +1,20 @@
 """Personalisation: the paper's two-pass fit of one person over K scans.
 
 ``personalize(model, scans)`` finds one identity ``θ``, one expression ``ψ_k`` and one
-similarity pose per scan, and per-vertex offsets ``U*`` shared by all scans, minimising
+rigid pose per scan, and per-vertex offsets ``U*`` (along the normals) shared by all scans,
+minimising
 
-    E = λ Σ_k E_d(M_k) + γ Σ_k E_r(M_k) + priors,   M_k = M(θ, ψ_k) + U*
+    E = λ Σ_k E_d(M_k) + γ Σ_k Φ(L U*) + priors,   M_k = M(θ, ψ_k) + U*
 
-in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``; (2) jointly over
-``θ, ψ_1..ψ_K``, ``U*`` and the poses, optionally on a subdivided model so ``U*`` can hold
-detail finer than the model mesh. Each outer iteration refreshes the correspondences (model
-to scan, plus the scan-to-model pull that closes gaps the model has, such as parted lips)
-and the IRLS weights, takes the exact shape step of :mod:`facefit.fitting.solver` with the
-poses fixed, then an exact similarity step (weighted Umeyama) per scan with the shape fixed.
+in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``; (2) over
+``ψ_1..ψ_K``, ``U*`` and the poses with the pass-1 ``θ`` (``pass2_identity`` frees it), on
+a subdivided model so ``U*`` can hold detail finer than the model mesh. Each outer
+iteration refreshes the correspondences (model to scan as point-to-plane rows, plus the
+scan-to-model pull that closes gaps the model has, such as parted lips, and the landmark
+anchor) and takes the exact joint Gauss–Newton step of :mod:`facefit.fitting.joint` in the
+coefficients and every pose; pass 2 first solves ``U*`` on the same correspondences
+(:func:`facefit.fitting.joint.normal_offset_step`). The semantic priors are those of
+:mod:`facefit.fitting.priors`; the plausibility checks those of :mod:`facefit.fitting.checks`.
 """
 
 from __future__ import annotations

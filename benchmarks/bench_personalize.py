@@ -11,6 +11,11 @@ target (semantics issue; the earlier generic/personalised ratio is retired) is p
 RMS ≤ 0.5 mm with landmarks and ≤ 0.6 mm without. Vertex correspondence, rest pose and
 weights against exact truth: ``bench_semantics.py``.
 
+Per run it also prints where the time went (``result.timings``: loading, alignment, pass 1,
+pass 2, metrics; plus writing the output folder, timed here) and the peak memory of the
+process during the run (``VmHWM`` from ``/proc/self/status``, reset before each run through
+``/proc/self/clear_refs``; ``ru_maxrss``, the peak since start, where that is unavailable).
+
 Baseline, same run: ``trimesh.registration.nricp_amberg`` with its default step schedule fits
 the model's mean mesh (started at facefit's landmark alignment, with the 68 landmarks as its
 landmark term, and a 10 mm match threshold since its default of 0.1 is in scan units) to ONE
@@ -23,12 +28,14 @@ import argparse
 import json
 import logging
 import os
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from facefit.fitting.metrics import distance_summary, points_to_surface
+from facefit.fitting.outputs import write_personalization
 from facefit.fitting.personalize import personalize
 from facefit.geometry.alignment import align_from_landmarks, read_landmarks
 from facefit.geometry.scan import load_scan
@@ -48,13 +55,44 @@ def gt_errors(fit, vertices, faces, pose, gt_path: Path) -> np.ndarray:
     return points_to_surface(gt, pose.apply(vertices), faces)
 
 
+def _reset_peak_memory() -> bool:
+    """Reset the kernel's peak-RSS counter of this process (Linux); False where it cannot."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_memory_mib(reset: bool) -> float:
+    """Peak resident memory (MiB): since the last reset, else since the process started."""
+    if reset:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def run_person(model, person: Path, use_landmarks: bool, options: dict):
     names = json.loads((person / "person.json").read_text())["train"]
     scans = [person / f"{n}.ply" for n in names]
     landmarks = [person / f"{n}.lmk68.txt" for n in names] if use_landmarks else None
+    reset = _reset_peak_memory()
     t = time.perf_counter()
     result = personalize(model, scans, landmarks, **options)
     seconds = time.perf_counter() - t
+    peak = peak_memory_mib(reset)
+    with tempfile.TemporaryDirectory() as folder:
+        t = time.perf_counter()
+        write_personalization(result, Path(folder) / "out")
+        write_s = time.perf_counter() - t
+        size = (Path(folder) / "out" / "personalized.npz").stat().st_size / 2**20
+    split = ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())
+    print(f"{person.name} ({'with' if use_landmarks else 'without'} landmarks): {seconds:.1f} s "
+          f"[{split}; then writing {write_s:.1f} s, personalized.npz {size:.1f} MB]; peak "
+          f"memory {peak:.0f} MiB{'' if reset else ' (since start)'}", flush=True)
     rows = []
     for name, fit in zip(names, result.fits, strict=True):
         gt = person / f"{name}.gt_narrow.npy"

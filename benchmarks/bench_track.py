@@ -24,6 +24,16 @@ than the identity RMS on every test scan.
   mesh's vertex normals passed along (a ``Scan`` built directly: ``from_arrays`` takes no
   normals). Frames are tracked as one sequence (warm starts).
 
+- 20k-point clouds as PLY files, the way ``facefit track`` and the shared evaluator's
+  ``trackfps`` get them: the first test scan's surface sampled afresh per frame (a still
+  sequence), with and without the triangles' normals in the file, tracked from the files
+  (reading counted). Baseline, same run: the same frames with every point's normal and rim
+  computed when the file is read (what loading a cloud did before normals and rims were
+  computed per point where the face lands, and before the next frame was prepared in a
+  second thread).
+
+Targets (issue 15): 30 frames/s warm on 20k-point clouds with normals, 20 without.
+
 Baseline, same run: the same cloud frames each tracked on their own (a fresh automatic
 alignment per frame, i.e. re-initialising every frame); the ratio is warm fps / baseline fps.
 Where the time goes is printed from perf_counter sections and a cProfile of one sequence.
@@ -56,7 +66,7 @@ SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
 BENCH = SHARED / "data" / "bench"
 MIN_REDUCTION = 0.30
 CLOUD_POINTS = 20_000
-TARGET_FPS = 10.0
+TARGET_FPS = {True: 30.0, False: 20.0}  # clouds with / without normals
 QUICK = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}
 
 
@@ -112,15 +122,16 @@ def cloud_scan(points: np.ndarray, normals: np.ndarray | None, boundary: np.ndar
                 boundary_vertices=boundary, source_indices=np.arange(len(points)))
 
 
-def sequence_summary(result, build_s: float, total_s: float) -> str:
+def sequence_summary(result, build_s: float, total_s: float, normals: bool = True) -> str:
     """fps of the warm-started frames (scan build + index + fit), first frame, overall."""
     seconds = np.array([f.metrics["seconds"] for f in result.frames])
     warm = ~np.array([f.metrics["reinitialised"] for f in result.frames])
     median = np.median([f.metrics["fit_to_scan"]["median"] for f in result.frames])
     if warm.any():
         per = build_s + float(seconds[warm].mean())
-        verdict = "OK" if 1.0 / per >= TARGET_FPS else "BELOW"
-        warm_text = (f"{1.0 / per:.2f} frames/s warm [{verdict} target {TARGET_FPS:.0f}] "
+        target = TARGET_FPS[normals]
+        verdict = "OK" if 1.0 / per >= target else "BELOW"
+        warm_text = (f"{1.0 / per:.2f} frames/s warm [{verdict} target {target:.0f}] "
                      f"({1e3 * build_s:.0f} ms scan build + "
                      f"{1e3 * float(seconds[warm].mean()):.0f} ms index+fit per frame)")
     else:
@@ -193,7 +204,8 @@ def speed(person: Path, model, n_frames: int) -> None:
             result = track(model, scans)
             total = time.perf_counter() - t + build * len(scans)
             print(f"20k clouds, {label}, {normals_label} ({len(scans)} frames): "
-                  + sequence_summary(result, build, total))
+                  + sequence_summary(result, build, total, normals_label.startswith("mesh")))
+    cloud_files(person, model, n_frames)
 
     # where the build time goes for a 20k cloud
     pts = moved[0][0]
@@ -230,6 +242,55 @@ def speed(person: Path, model, n_frames: int) -> None:
     print("cProfile, incremental-motion clouds with estimated normals (scan build + "
           "tracking), top 12 by own time:")
     print("\n".join(line for line in stream.getvalue().splitlines()[6:] if line.strip()))
+
+
+def _eager(scan: Scan) -> Scan:
+    """``scan`` with every point's normal and rim computed now (loading before issue 15)."""
+    return Scan(vertices=scan.vertices, faces=scan.faces, normals=scan.normals,
+                path=scan.path, units=scan.units, to_mm=scan.to_mm,
+                boundary_vertices=scan.boundary_vertices, source_indices=scan.source_indices)
+
+
+def cloud_files(person: Path, model, n_frames: int) -> None:
+    """Clouds from PLY files as the evaluator's ``trackfps`` makes them, against eager
+    loading in the same run (warm frames; the first frame's alignment excluded)."""
+    import tempfile
+
+    import trimesh
+
+    mesh = trimesh.load(person / "test0.ply", process=False)
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as folder:
+        for normals in (True, False):
+            paths = []
+            for k in range(n_frames):
+                pts, fid = trimesh.sample.sample_surface(mesh, CLOUD_POINTS,
+                                                         seed=int(rng.integers(1 << 30)))
+                paths.append(Path(folder) / f"{'n' if normals else 'p'}{k:04d}.ply")
+                cloud = (trimesh.Trimesh(pts, np.zeros((0, 3), int), process=False,
+                                         vertex_normals=mesh.face_normals[fid])
+                         if normals else trimesh.PointCloud(pts))
+                cloud.export(paths[-1])
+            # baseline: read, then every point's normal and rim, then track
+            t = time.perf_counter()
+            scans = [_eager(load_scan(p)) for p in paths]
+            read = (time.perf_counter() - t) / len(paths)
+            result = track(model, scans)
+            warm = [f.metrics["seconds"] for f in result.frames
+                    if not f.metrics["reinitialised"]]
+            rates = {"eager": 1.0 / (read + float(np.mean(warm)))}
+            # facefit now: track() reads the files (the next one in a second thread)
+            t = time.perf_counter()
+            result = track(model, paths)
+            total = time.perf_counter() - t
+            rates["per point"] = (len(paths) - 1) / (total - result.frames[0].metrics["seconds"])
+            target = TARGET_FPS[normals]
+            fps = rates["per point"]
+            print(f"20k-cloud PLY files, {'with' if normals else 'without'} normals in the "
+                  f"file ({n_frames} frames, still sequence): {fps:.1f} frames/s after the "
+                  f"first [{'OK' if fps >= target else 'BELOW'} target {target:.0f}]; "
+                  f"baseline eager normals and rims {rates['eager']:.1f} frames/s: ratio "
+                  f"{fps / rates['eager']:.2f}x")
 
 
 def main() -> None:

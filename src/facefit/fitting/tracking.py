@@ -144,7 +144,9 @@ class FrameFit:
     metrics : dict
         ``fit_to_scan``: distance statistics (mm) over the face vertices that carry the
         data term; ``reinitialised``: whether the frame was aligned afresh instead of
-        warm-started; ``seconds``: time for the frame, loading included.
+        warm-started; ``seconds``: wall time the frame took in the tracking loop (its
+        reading and these distances are computed beside the previous and the next fit,
+        in a second thread; waiting for them is included).
     warnings : list of str
         Why the fit looks implausible, if it does (it is kept all the same).
     """
@@ -262,26 +264,31 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
                                 f"frames; give one per frame")
     fitter = FrameFitter(model, opts.frame_settings())
     t_start = time.perf_counter()
-    fits: list[FrameFit] = []
     warnings: list[str] = []
     pose: Similarity | None = None
     psi = model.expression_vector()
-    # Frame k + 1 is read and indexed by a second thread while frame k is fitted (the
-    # file parsing, KD-tree and neighbour searches release the GIL), together with the
-    # normals and rims of the cloud points where frame k's warm start puts the face.
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-frames") as reader:
-        ahead = reader.submit(_prepare_frame, sources[0], units, None)
+    # A second thread reads and indexes frame k + 1 while frame k is fitted (the file
+    # parsing, KD-tree and neighbour searches release the GIL), with the normals and rims
+    # of the cloud points where frame k's warm start puts the face, and then measures
+    # frame k's fit: only the fits themselves run one after the other.
+    finished = []
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-frames") as helper:
+        ahead = helper.submit(_prepare_frame, sources[0], units, None)
         for k in range(len(sources)):
             t0 = time.perf_counter()
             scan, index = ahead.result()
             if k + 1 < len(sources):
                 hint = (None if pose is None
                         else pose.apply(fitter.sub_base + fitter.sub_jacobian @ psi))
-                ahead = reader.submit(_prepare_frame, sources[k + 1], units, hint)
-            pose, psi = _track_frame(k, scan, index, t0, model, fitter, opts, landmarks,
-                                     pose, psi, fits, warnings)
+                ahead = helper.submit(_prepare_frame, sources[k + 1], units, hint)
+            fit = _track_frame(k, scan, index, model, fitter, opts, landmarks, pose, psi)
+            fit.metrics["seconds"] = time.perf_counter() - t0
+            pose, psi = fit.pose, fit.expression
+            warnings.extend(fit.warnings)
+            finished.append(helper.submit(_measure_frame, fit, index, fitter))
             if progress:
                 progress("tracking", k + 1, len(sources))
+        fits = [done.result() for done in finished]
     return TrackingResult(fits, list(model.expression_names), model.faces, opts,
                           time.perf_counter() - t_start, warnings, fitter.candidates)
 
@@ -299,13 +306,12 @@ def _prepare_frame(source: Scan | Path, units: str, hint: np.ndarray | None
     return scan, index
 
 
-def _track_frame(k: int, scan: Scan, index: ClosestPoints, t0: float, model: FaceModel,
+def _track_frame(k: int, scan: Scan, index: ClosestPoints, model: FaceModel,
                  fitter: FrameFitter, opts: TrackOptions, landmarks, pose: Similarity | None,
-                 psi: np.ndarray, fits: list[FrameFit], warnings: list[str]
-                 ) -> tuple[Similarity, np.ndarray]:
+                 psi: np.ndarray) -> FrameFit:
     """Fit frame ``k`` from the previous ``pose`` and ``psi`` (``pose`` None: the first
-    frame); appends its :class:`FrameFit` to ``fits`` and its warnings to ``warnings`` and
-    returns the pose and expression the next frame starts from."""
+    frame). The :class:`FrameFit` has its pose, expression, warnings and ``reinitialised``;
+    :func:`_measure_frame` adds the mesh and the distances."""
     name = scan.path.stem if scan.path is not None else f"frame{k:05d}"
     where = scan.path or name
     check_scan_size(scan, model, str(where))
@@ -335,18 +341,20 @@ def _track_frame(k: int, scan: Scan, index: ClosestPoints, t0: float, model: Fac
             f"{PLAUSIBLE_MEDIAN_MM} mm on ≥ {PLAUSIBLE_ACCEPTED:.0%}); check the frame")
         for message in frame_warnings:
             log.warning("%s", message)
-    warnings.extend(frame_warnings)
-    pose, psi = result.pose, result.expression
-    vertices = fitter.instance(psi)
-    # on the data subset: the summary of what was fitted, at a quarter of the queries
-    errors = fit_to_scan_distances(index, pose.apply(vertices[fitter.subset]),
-                                   fitter.sub_candidates)
-    fits.append(FrameFit(name, scan, pose, psi.copy(), vertices, {
-        "fit_to_scan": distance_summary(errors), "reinitialised": reinitialised,
-        "seconds": time.perf_counter() - t0}, frame_warnings))
     log.debug("%s: median %.3f mm (%s)", name, result.median,
               "re-initialised" if reinitialised else "warm start")
-    return pose, psi
+    return FrameFit(name, scan, result.pose, result.expression.copy(), None,
+                    {"reinitialised": reinitialised}, frame_warnings)
+
+
+def _measure_frame(fit: FrameFit, index: ClosestPoints, fitter: FrameFitter) -> FrameFit:
+    """``fit`` with its mesh and its ``fit_to_scan`` distances (first in its metrics)."""
+    fit.vertices = fitter.instance(fit.expression)
+    # on the data subset: the summary of what was fitted, at a quarter of the queries
+    errors = fit_to_scan_distances(index, fit.pose.apply(fit.vertices[fitter.subset]),
+                                   fitter.sub_candidates)
+    fit.metrics = {"fit_to_scan": distance_summary(errors), **fit.metrics}
+    return fit
 
 
 def _plausible(result, max_median: float) -> bool:

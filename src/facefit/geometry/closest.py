@@ -18,7 +18,6 @@ from scipy.spatial import cKDTree
 from facefit.errors import InvalidInputError
 from facefit.geometry.scan import (
     CloudNeighbourhoods,
-    boundary_vertex_mask,
     edge_use_counts,
     estimate_point_normals,
 )
@@ -125,9 +124,10 @@ class ClosestPoints:
         if len(f):
             self._index_triangles()
             self.normals = None
-            if boundary_vertices is None:
-                boundary_vertices = boundary_vertex_mask(f, len(v))
             self._border_edge = _face_border_edges(f)
+            if boundary_vertices is None:  # the ends of those edges (one edge count for both)
+                boundary_vertices = np.zeros(len(v), dtype=bool)
+                boundary_vertices[f[:, [[1, 2], [2, 0], [0, 1]]][self._border_edge]] = True
             # Triangles touching the border at all: the only ones whose points can be on it.
             self._face_on_border = self._border_edge.any(1) | boundary_vertices[f].any(1)
         else:

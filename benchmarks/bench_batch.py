@@ -14,9 +14,11 @@ personalised three ways, each into its own fresh folder:
 3. ``facefit.personalize_many`` on a 2-worker ``LocalCluster``.
 
 Throughput is people per hour of wall time, cluster start included. Peak memory per
-worker is the largest ``ru_maxrss`` a worker process reported after a person (its whole
+worker is the largest ``VmHWM`` a worker process reported after a person (its whole
 life: Python, facefit, Dask and the fits). The machine's load average is printed before
-and after every phase: other jobs on the machine skew the ratios. Acceptance (issue 16):
+and after every phase, and the CPU time each phase got, as cores busy (CPU seconds over
+wall seconds): other jobs on the machine skew the ratios, and a phase that got less than
+its cores was measured under contention. Acceptance (issue 16):
 2 workers reach at least 1.7x the sequential throughput on a 2-core machine.
 """
 
@@ -61,8 +63,8 @@ def load() -> str:
     return "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
 
-def sequential(people: list[Person], out: Path, options: dict) -> tuple[float, list[float]]:
-    started = time.perf_counter()
+def sequential(people: list[Person], out: Path, options: dict):
+    started, cpu = time.perf_counter(), time.process_time()
     model = load_model("default")
     times = []
     for person in people:
@@ -71,7 +73,7 @@ def sequential(people: list[Person], out: Path, options: dict) -> tuple[float, l
         attach_landmarks(result, list(person.landmarks))
         write_personalization(result, out / person.name)
         times.append(time.perf_counter() - t0)
-    return time.perf_counter() - started, times
+    return time.perf_counter() - started, times, time.process_time() - cpu
 
 
 def batch(people: list[Person], out: Path, workers: int, options: dict):
@@ -105,22 +107,25 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="facefit-bench-batch-"))
     try:
         print(f"sequential loop: {load()}")
-        seq_wall, seq_times = sequential(people, work / "sequential", options)
+        seq_wall, seq_times, seq_cpu = sequential(people, work / "sequential", options)
         seq_rss = peak_rss_mb()
         print(f"  {seq_wall:.1f} s, {3600 * len(people) / seq_wall:.1f} people/h; per person "
               f"{min(seq_times):.1f}-{max(seq_times):.1f} s (mean "
               f"{sum(seq_times) / len(seq_times):.1f}); peak RSS of this process "
-              f"{seq_rss:.0f} MB; {load()}")
+              f"{seq_rss:.0f} MB; CPU {seq_cpu / len(people):.1f} s per person, "
+              f"{seq_cpu / seq_wall:.2f} cores busy; {load()}")
         results = {}
         for workers in (1, 2):
             print(f"personalize_many, {workers} worker(s): {load()}")
             wall, rows, peaks = batch(people, work / f"dask{workers}", workers, options)
             times = [r["seconds"] for r in rows]
+            cpu = sum(r["cpu_seconds"] for r in rows)
             results[workers] = wall
             print(f"  {wall:.1f} s, {3600 * len(people) / wall:.1f} people/h; per person "
                   f"{min(times):.1f}-{max(times):.1f} s (mean {sum(times) / len(times):.1f}); "
                   f"peak RSS per worker {', '.join(f'{v:.0f}' for v in peaks.values())} MB; "
-                  f"{load()}")
+                  f"CPU {cpu / len(people):.1f} s per person, {cpu / wall:.2f} of {workers} "
+                  f"cores busy; {load()}")
         size = sum(f.stat().st_size for f in (work / "dask2").rglob("*") if f.is_file())
         print(f"output: {size / 1e6 / len(people):.1f} MB per person")
         for workers, wall in results.items():

@@ -89,6 +89,7 @@ def test_batch_completes_and_records_the_failing_person(first_batch):
         row = by_name[name]
         assert row["status"] == "done" and row["error"] == "" and row["attempts"] == 1
         assert row["scans"] == 2 and row["peak_rss_mb"] > 50
+        assert 0 < row["cpu_seconds"] < 1.5 * row["seconds"]  # one thread per worker
         # a generic fit is worse than the personalised one on the same scans
         assert 0 < row["personalized_rms_mm"] < row["generic_rms_mm"] < 10
         report = json.loads((out / name / "report.json").read_text())

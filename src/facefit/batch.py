@@ -77,7 +77,7 @@ MANIFEST_COLUMNS = ("person", "scan", "landmarks", "neutral", "units")
 BATCH_JSON, BATCH_CSV, INDEX_HTML, THUMBNAILS = ("batch.json", "batch.csv", "index.html",
                                                  "thumbnails")
 #: Columns of ``batch.csv`` (and keys of each row ``personalize_many`` returns).
-TABLE_COLUMNS = ("person", "status", "error", "seconds", "attempts", "scans",
+TABLE_COLUMNS = ("person", "status", "error", "seconds", "cpu_seconds", "attempts", "scans",
                  "generic_rms_mm", "personalized_rms_mm", "personalized_median_mm",
                  "worst_scan", "worst_personalized_rms_mm", "warnings", "peak_rss_mb",
                  "worker")
@@ -307,8 +307,9 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
     Returns
     -------
     dict
-        ``status`` ("done" or "failed"), ``error``, ``seconds``, ``peak_rss_mb`` (this
-        worker process's peak so far), ``worker`` (host:pid).
+        ``status`` ("done" or "failed"), ``error``, ``seconds`` (wall), ``cpu_seconds``
+        (this process's CPU time meanwhile), ``peak_rss_mb`` (this worker process's peak so
+        far), ``worker`` (host:pid).
     """
     from threadpoolctl import threadpool_limits
 
@@ -317,7 +318,7 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
     from facefit.fitting.personalize import PersonalizeOptions, personalize
     from facefit.fitting.report import attach_landmarks
 
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     options = dict(options or {})
     status, error = "done", ""
     try:
@@ -340,7 +341,8 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
         log.exception("personalising %s failed", person.name)
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     return {"status": status, "error": error, "seconds": time.perf_counter() - started,
-            "peak_rss_mb": peak_rss_mb(), "worker": f"{socket.gethostname()}:{os.getpid()}"}
+            "cpu_seconds": time.process_time() - cpu, "peak_rss_mb": peak_rss_mb(),
+            "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
 # ------------------------------------------------------------------------------ results
@@ -572,7 +574,8 @@ def local_cluster(workers: int | None = None):
     """A ``distributed.Client`` on a new ``LocalCluster`` as ``facefit batch`` starts it.
 
     ``workers`` processes (default: the CPU count) of one thread each, with BLAS, OpenMP and
-    libigl pinned to one thread (:data:`SINGLE_THREAD_ENV`); the scheduler gives each
+    libigl pinned to one thread (:data:`SINGLE_THREAD_ENV`), ignoring SIGINT (Ctrl-C stops
+    the batch through its client, see :mod:`facefit._batch_worker`); the scheduler gives each
     worker one task at a time and reports a task whose worker died at once, so that
     :func:`personalize_many` counts and retries it. Closed (workers stopped) on exit.
 
@@ -590,7 +593,7 @@ def local_cluster(workers: int | None = None):
     with dask.config.set(config):
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                processes=True, dashboard_address=":0",
-                               env=dict(SINGLE_THREAD_ENV))
+                               env=dict(SINGLE_THREAD_ENV), preload=["facefit._batch_worker"])
         try:
             client = Client(cluster)
         except BaseException:
@@ -733,7 +736,7 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
         row = rows[person.name]
         row.update(headline_metrics(report), status="skipped")
         old = previous.get(person.name, {})
-        for key in ("seconds", "attempts", "peak_rss_mb", "worker"):
+        for key in ("seconds", "cpu_seconds", "attempts", "peak_rss_mb", "worker"):
             row[key] = old.get(key, row[key])
     log.info("batch of %d people: %d finished earlier, %d to do", len(people),
              len(people) - len(todo), len(todo))

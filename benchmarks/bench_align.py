@@ -24,7 +24,7 @@ from facefit.geometry.scan import load_scan
 from facefit.geometry.transforms import Similarity
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")) / "data"
+DATA = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve() / "data"
 THRESHOLD_MM = 3.0
 
 

@@ -40,7 +40,7 @@ from facefit.fitting.report import attach_landmarks
 from facefit.models import load_model
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
+SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()
 FOLDERS = [SHARED / "data" / "bench" / f"person011_{i}" for i in range(3)] + [
     SHARED / "data" / "bench_default" / f"dperson021_{i}" for i in range(3)]
 QUICK = {"pass1_iterations": 6, "pass2_iterations": 4}

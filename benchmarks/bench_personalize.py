@@ -42,7 +42,7 @@ from facefit.geometry.scan import load_scan
 from facefit.models import load_model
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
+SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()
 BENCH = SHARED / "data" / "bench"
 MAX_RMS_MM = {True: 0.5, False: 0.6}   # with / without landmarks
 QUICK = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}

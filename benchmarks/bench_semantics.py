@@ -38,7 +38,7 @@ from facefit.geometry.transforms import umeyama
 from facefit.models import load_model
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
+SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()
 BENCH = SHARED / "data" / "bench_default"
 FALSE_ON = 0.2
 

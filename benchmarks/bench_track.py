@@ -62,7 +62,7 @@ from facefit.geometry.transforms import Similarity
 from facefit.models import load_model
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
+SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()
 BENCH = SHARED / "data" / "bench"
 MIN_REDUCTION = 0.30
 CLOUD_POINTS = 20_000

@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def shared_root() -> Path:
-    return Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared"))
+    return Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()
 
 
 @pytest.fixture(scope="session")

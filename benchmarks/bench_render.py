@@ -1,4 +1,4 @@
-"""Render speed of facefit.visualize against matplotlib's plot_trisurf, same meshes, same run.
+"""Render speed of facefit.render against matplotlib's plot_trisurf, same meshes, same run.
 
 Usage::
 
@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from facefit.fitting.report import error_heatmap
-from facefit.visualize import render_mesh
+from facefit.render import render_mesh
 
 
 def relief_grid(n: int) -> tuple[np.ndarray, np.ndarray]:

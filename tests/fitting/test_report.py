@@ -21,7 +21,7 @@ from facefit.fitting.report import (
     format_value,
     write_html_report,
 )
-from facefit.visualize import png_bytes
+from facefit.render import png_bytes
 
 
 class ReportParser(HTMLParser):

@@ -29,7 +29,7 @@ import numpy as np
 from facefit._atomic import atomic_path
 from facefit.errors import InvalidInputError
 from facefit.fitting.viewer import PLOTLY_JS, VIEWER_JS
-from facefit.visualize import camera_for, colorbar, hstack_images, png_bytes, render
+from facefit.render import camera_for, colorbar, hstack_images, png_bytes, render
 
 __all__ = [
     "ReportImage",
@@ -117,7 +117,7 @@ def error_heatmap(vertices: np.ndarray, faces: np.ndarray, errors: np.ndarray, *
     title : str
         Caption of the picture.
     views : sequence of str or (azimuth_deg, elevation_deg)
-        Views, left to right (see :mod:`facefit.visualize`).
+        Views, left to right (see :mod:`facefit.render.camera`).
     cmap : str
         Matplotlib colormap name.
     size : int

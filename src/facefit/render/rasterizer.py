@@ -1,58 +1,29 @@
-"""A small, fast software renderer for meshes, heat maps and landmarks, plus PNG helpers.
+"""An orthographic, z-buffered rasteriser written entirely in vectorised numpy.
 
-The renderer is an orthographic, z-buffered rasteriser written entirely in vectorised numpy:
-each triangle's pixel bounding box is expanded into candidate pixels (``np.repeat`` and index
+Each triangle's pixel bounding box is expanded into candidate pixels (``np.repeat`` and index
 arithmetic, processed in chunks of bounded memory), an edge-function test keeps the pixel
 centres inside the triangle, and ``np.minimum.at`` over a packed ``(depth, face)`` integer key
 resolves visibility. Shading (Lambert plus ambient from smooth per-vertex normals) and scalar
 colouring are then evaluated once per covered pixel.
 
-Conventions (model axes: +Y up, the face looks along +Z, +X is the subject's left):
-
-- ``"front"`` puts the camera on +Z looking along -Z with +Y up, so the subject's left (+X)
-  appears on the image right, as in a photograph of the person;
-- ``"left"`` / ``"right"`` put the camera on the subject's left (+X) / right (-X) side;
-- ``"top"`` looks down along -Y with the face (+Z) towards the image bottom;
-- ``(azimuth_deg, elevation_deg)`` rotates the camera about +Y from +Z towards +X, then
-  raises it towards +Y: ``"front" = (0, 0)``, ``"left" = (90, 0)``, ``"top" = (0, 90)``.
+The views and cameras are those of :mod:`facefit.render.camera`.
 """
 
 from __future__ import annotations
 
-import io
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from os import PathLike
 
 import numpy as np
 
-from facefit._atomic import atomic_path
 from facefit.errors import InvalidInputError
+from facefit.render._checks import _color, _colormap, _faces, _points, _vector3
+from facefit.render.camera import Camera, _to_camera, camera_for
 
-__all__ = [
-    "VIEWS",
-    "Camera",
-    "Rendering",
-    "camera_for",
-    "colorbar",
-    "hstack_images",
-    "png_bytes",
-    "render",
-    "render_mesh",
-    "save_png",
-]
+__all__ = ["DEFAULT_LIGHT", "Rendering", "render", "render_mesh"]
 
 log = logging.getLogger(__name__)
-
-VIEWS: dict[str, tuple[float, float]] = {
-    "front": (0.0, 0.0),
-    "back": (180.0, 0.0),
-    "left": (90.0, 0.0),
-    "right": (-90.0, 0.0),
-    "top": (0.0, 90.0),
-    "bottom": (0.0, -90.0),
-}
 
 # Light direction in camera coordinates (x right, y up, z towards the viewer): a key light
 # from the upper left of the camera gives faces readable relief without hiding colours.
@@ -66,53 +37,6 @@ _FACE_BITS = 32
 # Pixel centres this far outside a triangle (in barycentric units) still count as inside,
 # so that a centre lying exactly on a shared edge is never lost to float32 rounding.
 _INSIDE_EPS = 1e-5
-_MAX_SIZE = 16384
-
-
-@dataclass(frozen=True)
-class Camera:
-    """An orthographic camera.
-
-    Attributes
-    ----------
-    rotation : (3, 3) float64
-        Rows are the image right, image up and towards-the-viewer directions in world
-        coordinates.
-    center : (3,) float64
-        World point imaged at the centre of the picture (mesh units).
-    pixels_per_unit : float
-        Image scale, pixels per mesh unit (pixels per mm for facefit meshes).
-    width, height : int
-        Image size in pixels.
-    """
-
-    rotation: np.ndarray
-    center: np.ndarray
-    pixels_per_unit: float
-    width: int
-    height: int
-
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Project world points to pixel coordinates.
-
-        Parameters
-        ----------
-        points : (P, 3) float
-            World points.
-
-        Returns
-        -------
-        xy : (P, 2) float64
-            Pixel coordinates, x to the right and y down; pixel ``(r, c)`` covers
-            ``[c, c + 1) x [r, r + 1)``.
-        depth : (P,) float64
-            Distance along the viewing direction in mesh units; smaller is nearer.
-        """
-        cam = _to_camera(np.asarray(points, dtype=np.float64) - self.center, self.rotation)
-        xy = np.empty((cam.shape[1], 2))
-        xy[:, 0] = 0.5 * self.width + cam[0] * self.pixels_per_unit
-        xy[:, 1] = 0.5 * self.height - cam[1] * self.pixels_per_unit
-        return xy, -cam[2]
 
 
 @dataclass(frozen=True)
@@ -141,114 +65,6 @@ class Rendering:
     def mask(self) -> np.ndarray:
         """(H, W) bool: pixels covered by the mesh."""
         return self.face_index >= 0
-
-
-def view_rotation(view: str | tuple[float, float], up: Sequence[float] = (0.0, 1.0, 0.0)
-                  ) -> np.ndarray:
-    """Camera rotation for a named view or an ``(azimuth_deg, elevation_deg)`` pair.
-
-    Parameters
-    ----------
-    view : str or (2,) float
-        One of :data:`VIEWS` or ``(azimuth, elevation)`` in degrees (see the module doc).
-    up : (3,) float
-        World direction that should point up in the image; ignored (replaced by the limit
-        of nearby elevations) when it is parallel to the viewing direction.
-
-    Returns
-    -------
-    (3, 3) float64
-        Rows: image right, image up, towards the viewer.
-    """
-    if isinstance(view, str):
-        if view not in VIEWS:
-            raise InvalidInputError(f"unknown view {view!r}; expected one of {sorted(VIEWS)} "
-                                    "or an (azimuth_deg, elevation_deg) pair")
-        azimuth, elevation = VIEWS[view]
-    else:
-        try:
-            azimuth, elevation = (float(a) for a in view)
-        except (TypeError, ValueError):
-            raise InvalidInputError(f"view must be a name or (azimuth_deg, elevation_deg), "
-                                    f"got {view!r}") from None
-    up_vec = _vector3(up, "up")
-    if not np.isfinite([azimuth, elevation]).all() or np.linalg.norm(up_vec) == 0:
-        raise InvalidInputError(f"view {view!r} / up {up!r} must be finite and non-zero")
-    az, el = np.radians(azimuth), np.radians(elevation)
-    back = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
-    right = np.cross(up_vec / np.linalg.norm(up_vec), back)
-    if np.linalg.norm(right) < 1e-6:
-        # Looking straight along `up`: use the limit of elevations just short of it.
-        right = np.array([np.cos(az), 0.0, -np.sin(az)])
-        right -= (right @ back) * back
-    right /= np.linalg.norm(right)
-    return np.stack([right, np.cross(back, right), back])
-
-
-def camera_for(vertices: np.ndarray, *, faces: np.ndarray | None = None,
-               view: str | tuple[float, float] = "front",
-               up: Sequence[float] = (0.0, 1.0, 0.0), width: int = 480, height: int = 480,
-               margin: float = 0.05, center: Sequence[float] | None = None,
-               extent: float | None = None) -> Camera:
-    """Orthographic camera that fits ``vertices`` into the picture.
-
-    Parameters
-    ----------
-    vertices : (N, 3) float
-        Points to frame (mesh units).
-    faces : (F, 3) int, optional
-        When given (and not empty), only the vertices these triangles use are framed, so
-        stray unreferenced vertices cannot shrink the picture.
-    view, up
-        See :func:`view_rotation`.
-    width, height : int
-        Image size in pixels.
-    margin : float
-        Free border on each side as a fraction of the image size.
-    center : (3,) float, optional
-        World point at the image centre; default the centre of the projected bounds.
-    extent : float, optional
-        Half the size of the region shown along the shorter image side (mesh units),
-        margin included; default: fitted to the projected bounds.
-
-    Returns
-    -------
-    Camera
-    """
-    width, height = _image_size(width, height)
-    if not 0.0 <= margin < 0.5:
-        raise InvalidInputError(f"margin must be in [0, 0.5), got {margin}")
-    vertices = _points(vertices, "vertices", allow_empty=True)
-    if faces is not None:
-        faces = _faces(faces, len(vertices))
-        if len(faces):
-            used = np.zeros(len(vertices), dtype=bool)
-            used[faces.ravel()] = True
-            vertices = vertices[used]
-    rotation = view_rotation(view, up)
-    cam = _to_camera(vertices, rotation)
-    if cam.shape[1]:
-        lo, hi = cam.min(axis=1), cam.max(axis=1)
-    else:
-        lo, hi = np.full(3, -1.0), np.full(3, 1.0)
-    if center is None:
-        center_world = rotation.T @ (0.5 * (lo + hi))
-        half = 0.5 * (hi - lo)
-    else:
-        center_world = _vector3(center, "center")
-        c = rotation @ center_world
-        half = np.maximum(np.abs(hi - c), np.abs(lo - c))
-    if extent is None:
-        size = 1.0 - 2.0 * margin
-        scale = min(size * width / (2.0 * half[0]) if half[0] > 0 else np.inf,
-                    size * height / (2.0 * half[1]) if half[1] > 0 else np.inf)
-        if not np.isfinite(scale):  # a single point or empty mesh
-            scale = size * min(width, height) / 2.0
-    else:
-        if not (np.isfinite(extent) and extent > 0):
-            raise InvalidInputError(f"extent must be a positive number, got {extent}")
-        scale = min(width, height) / (2.0 * float(extent))
-    return Camera(rotation, center_world, float(scale), width, height)
 
 
 def render(vertices: np.ndarray, faces: np.ndarray, *, scalars: np.ndarray | None = None,
@@ -387,143 +203,6 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, **options) -> np.ndarra
     (H, W, 3) uint8
     """
     return render(vertices, faces, **options).image
-
-
-def colorbar(vmin: float, vmax: float, *, cmap: str = "magma", label: str = "",
-             height: int = 480, width: int = 110, extend: str = "neither",
-             nan_label: str | None = None,
-             nan_color: Sequence[float] = (0.62, 0.62, 0.62)) -> np.ndarray:
-    """A vertical colour-bar strip with ticks and a label.
-
-    Parameters
-    ----------
-    vmin, vmax : float
-        Value range (``vmin < vmax``).
-    cmap : str
-        Matplotlib colormap name.
-    label : str
-        Axis label, e.g. ``"distance to scan (mm)"``.
-    height, width : int
-        Strip size in pixels.
-    extend : {"neither", "min", "max", "both"}
-        Draw arrow ends for values clipped below ``vmin`` / above ``vmax``.
-    nan_label : str, optional
-        When given, a swatch of ``nan_color`` with this text is added under the bar.
-    nan_color : (3,) float in [0, 1]
-        Colour of that swatch.
-
-    Returns
-    -------
-    (height, width, 3) uint8
-    """
-    # Imported here: matplotlib's text machinery is only needed for this strip.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize
-    from matplotlib.figure import Figure
-
-    width, height = _image_size(width, height)
-    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
-        raise InvalidInputError(f"colorbar needs finite vmin < vmax, got {vmin}, {vmax}")
-    if extend not in ("neither", "min", "max", "both"):
-        raise InvalidInputError(f"extend must be neither/min/max/both, got {extend!r}")
-    dpi = 100
-    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor="white")
-    FigureCanvasAgg(fig)
-    bottom = 0.06 + (0.07 if nan_label else 0.0)
-    ax = fig.add_axes((0.1, bottom, 0.2, 0.94 - bottom - 0.03))
-    mappable = ScalarMappable(norm=Normalize(vmin, vmax), cmap=_colormap(cmap))
-    bar = fig.colorbar(mappable, cax=ax, extend=extend)
-    bar.ax.tick_params(labelsize=8)
-    if label:
-        bar.set_label(label, fontsize=9)
-    if nan_label:
-        swatch = fig.add_axes((0.1, 0.025, 0.2, 0.04))
-        swatch.set_facecolor(tuple(_color(nan_color, "nan_color")))
-        swatch.set_xticks([])
-        swatch.set_yticks([])
-        fig.text(0.34, 0.045, nan_label, fontsize=8, va="center")
-    fig.canvas.draw()
-    rgba = np.asarray(fig.canvas.buffer_rgba())
-    return np.ascontiguousarray(rgba[:height, :width, :3])
-
-
-def hstack_images(images: Sequence[np.ndarray], *, pad: int = 8,
-                  background: Sequence[int] = (255, 255, 255)) -> np.ndarray:
-    """Place pictures side by side, vertically centred, with ``pad`` pixels between them.
-
-    Parameters
-    ----------
-    images : sequence of (H_i, W_i, 3) uint8
-        Pictures to join.
-    pad : int
-        Gap in pixels.
-    background : (3,) int in [0, 255]
-        Fill colour of gaps and of the space above/below shorter pictures.
-
-    Returns
-    -------
-    (max H_i, sum W_i + pad * (n - 1), 3) uint8
-    """
-    images = [_image(im) for im in images]
-    if not images:
-        raise InvalidInputError("hstack_images needs at least one image")
-    if pad < 0:
-        raise InvalidInputError(f"pad must be >= 0, got {pad}")
-    fill = np.asarray(background, dtype=np.int64)
-    if fill.shape != (3,) or (fill < 0).any() or (fill > 255).any():
-        raise InvalidInputError(f"background must be 3 integers in [0, 255], got {background}")
-    height = max(im.shape[0] for im in images)
-    total = sum(im.shape[1] for im in images) + pad * (len(images) - 1)
-    out = np.empty((height, total, 3), dtype=np.uint8)
-    out[:] = fill.astype(np.uint8)
-    x = 0
-    for im in images:  # a handful of pictures, not mesh elements
-        y = (height - im.shape[0]) // 2
-        out[y:y + im.shape[0], x:x + im.shape[1]] = im[..., :3]
-        x += im.shape[1] + pad
-    return out
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    """Encode a picture as PNG.
-
-    Parameters
-    ----------
-    image : (H, W, 3) or (H, W, 4) uint8
-        RGB(A) picture.
-
-    Returns
-    -------
-    bytes
-        The PNG file's contents.
-    """
-    # Pillow is a hard dependency of matplotlib, so it is always installed with facefit.
-    from PIL import Image
-
-    image = _image(image)
-    buffer = io.BytesIO()
-    Image.fromarray(image).save(buffer, format="PNG")
-    return buffer.getvalue()
-
-
-def save_png(image: np.ndarray, path: str | PathLike) -> None:
-    """Write a picture to a PNG file atomically (no partial file on failure).
-
-    Parameters
-    ----------
-    image : (H, W, 3) or (H, W, 4) uint8
-        RGB(A) picture.
-    path : str or PathLike
-        Destination file; its folder is created when missing.
-    """
-    data = png_bytes(image)
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-    log.debug("wrote %s (%d bytes)", path, len(data))
-
-
-# --------------------------------------------------------------------------- internals
 
 
 def _rasterize(xy: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int,
@@ -762,21 +441,6 @@ def _draw_points(image: np.ndarray, depth: np.ndarray, camera: Camera, points: n
             image[rr[ok], cc[ok]] = np.broadcast_to(fill[:, None, :], (*rr.shape, 3))[ok]
 
 
-def _to_camera(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(P, 3) world vectors -> (3, P) camera coordinates (columns beat tiny matmuls here)."""
-    x, y, z = points.T
-    return np.stack([r[0] * x + r[1] * y + r[2] * z for r in rotation])
-
-
-def _colormap(name: str):
-    import matplotlib
-
-    try:
-        return matplotlib.colormaps[name]
-    except (KeyError, TypeError):
-        raise InvalidInputError(f"unknown matplotlib colormap {name!r}") from None
-
-
 def _value_range(scalars: np.ndarray, vmin: float | None, vmax: float | None
                  ) -> tuple[float, float]:
     finite = scalars[np.isfinite(scalars)]
@@ -789,60 +453,3 @@ def _value_range(scalars: np.ndarray, vmin: float | None, vmax: float | None
     if hi == lo:  # a constant field: show it at the bottom of the colormap
         hi = lo + max(abs(lo), 1.0) * 1e-9
     return lo, hi
-
-
-def _points(array, name: str, *, allow_empty: bool) -> np.ndarray:
-    try:
-        out = np.asarray(array, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be a numeric (N, 3) array") from None
-    if out.ndim != 2 or out.shape[1] != 3:
-        raise InvalidInputError(f"{name} must have shape (N, 3), got {out.shape}")
-    if not allow_empty and len(out) == 0:
-        raise InvalidInputError(f"{name} is empty")
-    if not np.isfinite(out).all():
-        raise InvalidInputError(f"{name} contains NaN or infinite coordinates")
-    return out
-
-
-def _faces(faces, n_vertices: int) -> np.ndarray:
-    out = np.asarray(faces)
-    if out.size == 0:
-        return np.zeros((0, 3), dtype=np.int64)
-    if out.ndim != 2 or out.shape[1] != 3 or not np.issubdtype(out.dtype, np.integer):
-        raise InvalidInputError(f"faces must be an (F, 3) integer array, got {out.shape} "
-                                f"{out.dtype}")
-    out = out.astype(np.int64, copy=False)
-    if out.min() < 0 or out.max() >= n_vertices:
-        raise InvalidInputError(f"face indices must be in [0, {n_vertices}), got "
-                                f"[{out.min()}, {out.max()}]")
-    return out
-
-
-def _vector3(value, name: str) -> np.ndarray:
-    out = np.asarray(value, dtype=np.float64)
-    if out.shape != (3,) or not np.isfinite(out).all():
-        raise InvalidInputError(f"{name} must be 3 finite numbers, got {value!r}")
-    return out
-
-
-def _color(value, name: str) -> np.ndarray:
-    out = _vector3(value, name)
-    if (out < 0).any() or (out > 1).any():
-        raise InvalidInputError(f"{name} must be an RGB triple in [0, 1], got {value!r}")
-    return out
-
-
-def _image_size(width, height) -> tuple[int, int]:
-    for name, v in (("width", width), ("height", height)):
-        if not isinstance(v, int | np.integer) or not 1 <= v <= _MAX_SIZE:
-            raise InvalidInputError(f"{name} must be an integer in [1, {_MAX_SIZE}], got {v!r}")
-    return int(width), int(height)
-
-
-def _image(image) -> np.ndarray:
-    out = np.asarray(image)
-    if out.dtype != np.uint8 or out.ndim != 3 or out.shape[2] not in (3, 4) or 0 in out.shape:
-        raise InvalidInputError(f"expected an (H, W, 3) or (H, W, 4) uint8 image, got "
-                                f"{out.shape} {out.dtype}")
-    return np.ascontiguousarray(out)

@@ -1,60 +1,14 @@
-"""Pixel facts of the software renderer and the PNG helpers."""
+"""Pixel facts of the software renderer: coverage, shading, colours, depth, points."""
 
 from __future__ import annotations
-
-import io
-from dataclasses import replace
-from pathlib import Path
 
 import matplotlib
 import numpy as np
 import pytest
-import trimesh
-from PIL import Image
+from _render_helpers import GREY, HEADLIGHT, grid, rgb8, square, unit_sphere
 
-from facefit import visualize
 from facefit.errors import InvalidInputError
-from facefit.visualize import (
-    camera_for,
-    colorbar,
-    hstack_images,
-    png_bytes,
-    render,
-    render_mesh,
-    save_png,
-    view_rotation,
-)
-
-GREY = (0.8, 0.8, 0.8)
-# Light along the viewing direction: a front-facing surface gets intensity exactly 1, so
-# rendered colours can be compared with the input colours (up to uint8 rounding).
-HEADLIGHT = (0.0, 0.0, 1.0)
-
-
-def rgb8(color) -> np.ndarray:
-    return np.rint(np.asarray(color[:3]) * 255).astype(int)
-
-
-def square(x0: float, x1: float, y0: float, y1: float, z: float = 0.0):
-    """Two triangles facing +Z."""
-    v = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], dtype=float)
-    return v, np.array([[0, 1, 2], [0, 2, 3]])
-
-
-def grid(n: int, wave: float = 0.0):
-    """(n x n) vertex grid over [-1, 1]^2 facing +Z, optionally with a sine relief."""
-    u = np.linspace(-1.0, 1.0, n)
-    x, y = np.meshgrid(u, u)
-    z = wave * np.sin(3 * x) * np.cos(2 * y)
-    v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
-    i = np.arange(n * n).reshape(n, n)
-    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
-    return v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-
-
-def unit_sphere(subdivisions: int = 4):
-    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    return np.asarray(m.vertices), np.asarray(m.faces)
+from facefit.render import rasterizer, render, render_mesh
 
 
 def test_background_fills_the_corners_and_image_is_uint8():
@@ -143,48 +97,6 @@ def test_scalars_are_interpolated_linearly_across_a_triangle():
     np.testing.assert_allclose(row[cols], 255 * x, atol=1.0)
 
 
-def test_front_view_puts_the_subjects_left_on_the_image_right():
-    # A right triangle whose vertical edge lies at +X.
-    v = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0]])
-    mask = render(v, [[0, 1, 2]], width=100, height=100).mask
-    cols = np.flatnonzero(mask.any(axis=0))
-    left_col, right_col = mask[:, cols[0]].sum(), mask[:, cols[-1]].sum()
-    assert right_col > 80 and left_col < 5
-    # ... and its horizontal edge at -Y (down).
-    rows = np.flatnonzero(mask.any(axis=1))
-    assert mask[rows[-1]].sum() > 80 and mask[rows[0]].sum() < 5
-
-
-@pytest.mark.parametrize(("view", "vertices", "full_edge"), [
-    # Camera on the subject's left (+X): the face direction (+Z) points to the image left.
-    ("left", [[0, 0, 0], [0, 0, 1], [0, 1, 1]], "left"),
-    ("right", [[0, 0, 0], [0, 0, 1], [0, 1, 1]], "right"),
-    # From above, +Z (the face) is at the bottom and +X stays on the right.
-    ("top", [[0, 0, 0], [0, 0, 1], [1, 0, 1]], "bottom-left"),
-    ("back", [[0, 0, 0], [1, 0, 0], [1, 1, 0]], "left"),
-])
-def test_named_views_orient_the_image(view, vertices, full_edge):
-    mask = render(np.array(vertices, float), [[0, 1, 2]], view=view, width=100,
-                  height=100).mask
-    rows = np.flatnonzero(mask.any(axis=1))
-    cols = np.flatnonzero(mask.any(axis=0))
-    edges = {"left": mask[:, cols[0]].sum(), "right": mask[:, cols[-1]].sum(),
-             "top": mask[rows[0]].sum(), "bottom": mask[rows[-1]].sum()}
-    for edge in full_edge.split("-"):
-        assert edges[edge] > 80, edges
-
-
-def test_view_rotation_is_orthonormal_and_matches_names():
-    for view in ("front", "left", "right", "top", "bottom", "back", (33.0, 71.0)):
-        rotation = view_rotation(view)
-        np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)
-        assert np.linalg.det(rotation) == pytest.approx(1.0)
-    np.testing.assert_allclose(view_rotation("left"), view_rotation((90.0, 0.0)), atol=1e-12)
-    # Rows: image right, image up, towards the viewer.
-    np.testing.assert_allclose(view_rotation("front"), np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(view_rotation("top")[1], [0, 0, -1], atol=1e-12)
-
-
 def test_nearer_surface_wins_whatever_the_triangle_order():
     far_v, far_f = square(-1, 1, -1, 1, z=0.0)
     near_v, near_f = square(-0.5, 0.5, -0.5, 0.5, z=0.2)
@@ -261,30 +173,10 @@ def test_chunked_rasterisation_matches_one_pass(monkeypatch):
     v, f = unit_sphere(3)
     one_pass = render(v, f, scalars=v[:, 0], view=(20.0, 30.0), width=160, height=120)
     # 50 candidates per chunk splits every size group into many chunks with odd seams.
-    monkeypatch.setattr(visualize, "_CHUNK_CANDIDATES", 50)
+    monkeypatch.setattr(rasterizer, "_CHUNK_CANDIDATES", 50)
     chunked = render(v, f, scalars=v[:, 0], view=(20.0, 30.0), width=160, height=120)
     np.testing.assert_array_equal(chunked.face_index, one_pass.face_index)
     np.testing.assert_array_equal(chunked.image, one_pass.image)
-
-
-def test_shared_camera_scale_across_views():
-    box = trimesh.creation.box(extents=(4.0, 2.0, 1.0))
-    v, f = np.asarray(box.vertices), np.asarray(box.faces)
-    cameras = [camera_for(v, view=view, width=100, height=100) for view in ("front", "left")]
-    scale = min(c.pixels_per_unit for c in cameras)
-    assert scale == pytest.approx(90 / 4)  # the 4-wide front view fills 90 % of the width
-    masks = [render(v, f, camera=replace(c, pixels_per_unit=scale)).mask for c in cameras]
-    # At 22.5 px per unit: front 4 x 2 units -> 90 x 45 px; left (Z across) 1 x 2 -> 22.5 x 45;
-    # a span of n px covers n or n + 1 pixel centres depending on where its ends fall.
-    assert masks[0].any(axis=0).sum() in (90, 91) and masks[0].any(axis=1).sum() in (45, 46)
-    assert masks[1].any(axis=0).sum() in (22, 23, 24) and masks[1].any(axis=1).sum() in (45, 46)
-
-
-def test_unreferenced_vertices_do_not_shrink_the_picture():
-    v, f = square(0, 1, 0, 1)
-    stray = np.concatenate([v, [[100.0, -50.0, 30.0]]])
-    np.testing.assert_array_equal(render_mesh(stray, f, width=64, height=64),
-                                  render_mesh(v, f, width=64, height=64))
 
 
 def test_empty_face_list_gives_background_only():
@@ -308,52 +200,3 @@ def test_bad_arguments_raise_invalid_input(kwargs, message):
     args = {"vertices": v, "faces": f, **kwargs}
     with pytest.raises(InvalidInputError, match=message):
         render(args.pop("vertices"), args.pop("faces"), **args)
-
-
-def test_colorbar_runs_through_the_colormap_bottom_to_top():
-    bar = colorbar(0.0, 5.0, cmap="viridis", label="distance to scan (mm)", height=300)
-    assert bar.shape == (300, 110, 3) and bar.dtype == np.uint8
-    column = bar[:, 22].astype(int)  # through the middle of the bar (axes at 10-30 % width)
-    inside = np.flatnonzero((column != 255).any(axis=1))
-    body = inside[3:-3]  # skip the black frame and its antialiased edge
-    assert len(body) > 200
-    t = (inside[-1] - body + 0.5) / (inside[-1] - inside[0] + 1)
-    expected = np.rint(matplotlib.colormaps["viridis"](t)[:, :3] * 255)
-    # The bar is drawn from 256 discrete levels resampled to ~250 rows, and viridis changes
-    # by up to ~3 levels per row: allow 6.
-    np.testing.assert_allclose(column[body], expected, atol=6)
-    with pytest.raises(InvalidInputError):
-        colorbar(1.0, 1.0)
-
-
-def test_hstack_centres_vertically_and_pads():
-    a = np.zeros((10, 4, 3), np.uint8)
-    b = np.full((6, 3, 3), 100, np.uint8)
-    out = hstack_images([a, b], pad=2, background=(255, 0, 0))
-    assert out.shape == (10, 9, 3)
-    np.testing.assert_array_equal(out[:, 4:6], np.broadcast_to([255, 0, 0], (10, 2, 3)))
-    assert (out[2:8, 6:] == 100).all() and (out[:2, 6:] == [255, 0, 0]).all()
-
-
-def test_png_round_trip_and_atomic_save(tmp_path: Path, monkeypatch):
-    image = np.random.default_rng(0).integers(0, 256, (17, 23, 3), dtype=np.uint8)
-    decoded = np.asarray(Image.open(io.BytesIO(png_bytes(image))))
-    np.testing.assert_array_equal(decoded, image)
-    target = tmp_path / "sub" / "picture.png"
-    save_png(image, target)
-    np.testing.assert_array_equal(np.asarray(Image.open(target)), image)
-
-    before = target.read_bytes()
-
-    def fail_halfway(self, data):
-        with open(self, "wb") as stream:
-            stream.write(data[: len(data) // 2])
-        raise OSError("disk full")
-
-    monkeypatch.setattr(Path, "write_bytes", fail_halfway)
-    with pytest.raises(OSError, match="disk full"):
-        save_png(image[::-1].copy(), target)
-    assert target.read_bytes() == before
-    assert sorted(p.name for p in target.parent.iterdir()) == ["picture.png"]
-    with pytest.raises(InvalidInputError):
-        png_bytes(image.astype(np.float32))

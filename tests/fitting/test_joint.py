@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
-from _fitting_helpers import face_model
+from _fitting_helpers import bilinear_samples, face_model
 
 from facefit.fitting.energies import detail_operator
 from facefit.fitting.joint import (
@@ -12,13 +14,16 @@ from facefit.fitting.joint import (
     ScanData,
     joint_energy,
     joint_gradient,
+    joint_hessian,
     joint_step,
     normal_offset_step,
     pose_increment,
 )
 from facefit.fitting.solver import CoefficientBounds, Jacobians
 from facefit.geometry.scan import vertex_normals
+from facefit.geometry.subdivision import repeated_midpoint_subdivision
 from facefit.geometry.transforms import Similarity
+from facefit.models.multilinear import hosvd_model
 
 
 @pytest.fixture(scope="module")
@@ -121,3 +126,96 @@ def test_normal_offsets_take_detail_along_the_normals(model):
     # recovered where the scan's planes see the bump (weak regulariser: a few % short)
     assert np.abs(s - detail)[seen].max() < 0.05
     assert s.shape == (len(model.mean),)
+
+
+def test_lifted_jacobians_give_the_subdivided_models_step(model):
+    """Products formed on the coarse mesh and lifted equal those of the explicit fine model."""
+    fine = model.subdivided(1)
+    lift, faces = repeated_midpoint_subdivision(model.faces, model.n_vertices, 1)
+    np.testing.assert_array_equal(faces, fine.faces)
+    explicit = Jacobians(fine.identity_jacobian(), fine.expression_jacobian())
+    lifted = Jacobians(model.identity_jacobian(), model.expression_jacobian(), lift)
+    rng = np.random.default_rng(4)
+    identity = rng.normal(size=model.n_identity)
+    expressions = rng.uniform(0.1, 0.6, size=(2, model.n_expression))
+    targets = [fine.instance(rng.normal(size=model.n_identity), e) for e in expressions]
+    priors = priors_of(model, sparsity=0.3)
+    results = []
+    for jac in (explicit, lifted):
+        # the same seed: the same plane and point pairs for both
+        scans = [scan_data(fine, jac, identity, e, t, np.random.default_rng(5))
+                 for e, t in zip(expressions, targets, strict=True)]
+        results.append((joint_hessian(scans, priors),
+                        joint_gradient(scans, priors, identity, expressions)))
+    np.testing.assert_allclose(lifted.apply(identity, expressions[0]),
+                               fine.instance(identity, expressions[0]) - fine.mean, atol=1e-9)
+    for explicit_result, lifted_result in zip(*results, strict=True):
+        # float32 Gram products (see Jacobians.single): ~1e-6 relative to the largest entry
+        scale = np.abs(explicit_result).max()
+        np.testing.assert_allclose(lifted_result, explicit_result, atol=1e-5 * scale)
+
+
+@pytest.fixture(scope="module")
+def multilinear():
+    """A HOSVD model of a truly bilinear data tensor, two scans of one person, priors."""
+    base = face_model(subdivisions=3)
+    rng = np.random.default_rng(4)
+    model = hosvd_model(bilinear_samples(base, rng), base.faces, ranks=(5, 4))  # exact
+    ids = np.array(model.metadata["training_identity_coefficients"])
+    exs = np.array(model.metadata["training_expression_coefficients"])
+    theta = ids[2] + 0.3 * rng.normal(size=5) * model.identity_prior.sigma
+    psis = np.stack([exs[0], exs[3] + 0.3 * rng.normal(size=4) * model.expression_prior.sigma])
+    targets = [model.instance(theta, psi) for psi in psis]
+    # personalize's prior scale (weight / σ²), here 1e-2: enough to make the bilinear gauge
+    # direction (cθ, ψ/c) definite, far too weak to move the fit.
+    bounds = CoefficientBounds(1e-2 / model.identity_prior.sigma**2,
+                               1e-2 / model.expression_prior.sigma**2, np.full(5, -np.inf),
+                               np.full(5, np.inf), np.full(4, -np.inf), np.full(4, np.inf))
+    return model, targets, bounds
+
+
+def test_multilinear_block_steps_never_raise_the_energy(multilinear):
+    # What personalisation does for a bilinear model: alternately pin ψ and θ through
+    # CoefficientBounds.pinned. With one block fixed the instance is exactly linear in the
+    # other, so each step minimises the energy of the free block (and the small pose
+    # increments) and the true energy cannot rise; a joint step overshoots here.
+    model, targets, bounds = multilinear
+    identity = model.identity.copy()
+    expressions = np.stack([model.neutral_expression] * 2)
+    poses = [Similarity.identity(), Similarity.identity()]
+
+    def energy():
+        value = float(np.sum(bounds.identity_precision * identity**2)
+                      + np.sum(bounds.expression_precision * expressions**2))
+        for pose, psi, target in zip(poses, expressions, targets, strict=True):
+            value += float(np.sum((pose.apply(model.instance(identity, psi)) - target) ** 2))
+        return value
+
+    def error():
+        return max(np.abs(pose.apply(model.instance(identity, psi)) - target).max()
+                   for pose, psi, target in zip(poses, expressions, targets, strict=True))
+
+    start, energies = error(), [energy()]
+    n = model.n_vertices
+    for it in range(40):
+        scans = [ScanData(instance=model.instance(identity, psi),
+                          jacobians=Jacobians(model.identity_jacobian(identity, psi),
+                                              model.expression_jacobian(identity, psi)),
+                          point_weights=np.ones(n), point_targets=pose.inverse().apply(target),
+                          plane_weights=np.zeros(n), plane_normals=np.zeros((n, 3)),
+                          plane_points=np.zeros((n, 3)), centre=model.mean.mean(axis=0))
+                 for pose, psi, target in zip(poses, expressions, targets, strict=True)]
+        stacked = np.concatenate([identity, expressions.ravel()])
+        pin = np.zeros(stacked.size, dtype=bool)
+        pin[len(identity):] = it % 2 == 0
+        pin[:len(identity)] = it % 2 == 1
+        priors = JointPriors(dataclasses.replace(bounds, pinned=np.where(pin, stacked, np.nan)),
+                             np.zeros(model.n_expression))
+        step = joint_step(scans, priors, identity, expressions, poses)
+        identity, expressions = step.identity, step.expressions
+        poses = [p.compose(m) for p, m in zip(poses, step.motions, strict=True)]
+        energies.append(energy())
+    # the pose increments are linearised rotations: second order in steps of ~1e-3 rad
+    assert np.all(np.diff(energies) <= 1e-6 * energies[0])
+    assert energies[-1] < 1e-3 * energies[0]
+    assert error() < 1e-2 * start

@@ -19,6 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
+from facefit.fitting.bounded_qp import solve_bounded_quadratic
 from facefit.fitting.correspondences import candidate_mask, find_correspondences
 from facefit.fitting.priors import (
     exclusive_pairs,
@@ -27,7 +28,6 @@ from facefit.fitting.priors import (
     expression_sparsity,
     frozen_mask,
 )
-from facefit.fitting.solver import solve_bounded_quadratic
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity

@@ -13,7 +13,7 @@ about the centroid ``g_k`` of the matched points, optionally a scale ``σ``):
     Σ_k [ Σ_i a_ki ‖T(m_ki) − c_ki‖² + Σ_i b_ki (n_kiᵀ T(m_ki) − n_kiᵀ p_ki)² ] + priors
 
 is then quadratic in ``x = (Δθ, Δψ_1..Δψ_K, δ_1..δ_K)`` and minimised exactly under the
-coefficient bounds (:func:`facefit.fitting.solver.solve_bounded_quadratic`).
+coefficient bounds (:func:`facefit.fitting.bounded_qp.solve_bounded_quadratic`).
 
 Why point-to-plane and why jointly: the data term is a distance to a *surface*. A point
 target ``c = p`` held fixed for the iteration behaves like a spring that keeps each vertex
@@ -40,12 +40,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
-from facefit.fitting.solver import (
-    CoefficientBounds,
-    Jacobians,
-    factor_spd,
-    solve_bounded_quadratic,
-)
+from facefit.fitting.bounded_qp import solve_bounded_quadratic
+from facefit.fitting.solver import CoefficientBounds, Jacobians, factor_spd
 from facefit.geometry.transforms import Similarity
 
 #: Prior weight on each pose increment (per unit of rotation in radians and of translation

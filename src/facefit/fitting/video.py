@@ -18,7 +18,7 @@ Fit per frame
     down-weighted), plus the expression priors of :mod:`facefit.fitting.priors` (L1
     sparsity, frozen units, exclusive pairs, a weak ridge), plus temporal terms pulling
     ``ψ`` and the pose towards the previous frame. Each Gauss–Newton step is an exact
-    bounded quadratic solve (:func:`facefit.fitting.solver.solve_bounded_quadratic`).
+    bounded quadratic solve (:func:`facefit.fitting.bounded_qp.solve_bounded_quadratic`).
     Frames are warm-started from the previous one; the first frame, a frame after a loss
     and a frame whose warm start does not fit (error beyond ``redetect_px`` of the face's
     size) start afresh from the detector's 3D points (a Procrustes alignment). The
@@ -54,6 +54,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import FacefitError, InvalidInputError
+from facefit.fitting.bounded_qp import solve_bounded_quadratic
 from facefit.fitting.priors import (
     DEFAULT_FROZEN_EXPRESSIONS,
     exclusive_pairs,
@@ -61,7 +62,6 @@ from facefit.fitting.priors import (
     expression_sparsity,
     frozen_mask,
 )
-from facefit.fitting.solver import solve_bounded_quadratic
 from facefit.geometry.transforms import Similarity, umeyama
 from facefit.models.base import FaceModel
 from facefit.video.correspondence import LandmarkCorrespondence, landmark_correspondence

@@ -51,6 +51,10 @@ KEEP_COMPONENT_FRACTION = 0.1
 KEEP_INSIDE_FRACTION = 5e-4
 MESH_SUFFIXES = {".ply", ".obj", ".stl", ".off", ".glb", ".gltf"}
 CLOUD_SUFFIXES = {".xyz", ".pts", ".txt"}
+#: What a folder of scans or frames is searched for: every file type :func:`load_scan` reads
+#: but ``.txt``, which in such a folder is a landmark file (``<scan>.lmk68.txt``); a
+#: ``.txt`` point cloud is read when it is named.
+SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".xyz", ".pts")
 
 
 class _CloudAttribute:

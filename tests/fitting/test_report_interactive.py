@@ -16,15 +16,15 @@ from facefit.fitting.report import (
     write_tracking_report,
 )
 from facefit.fitting.tracking import FrameFit, TrackingResult, TrackOptions
-from facefit.fitting.viewer import (
+from facefit.geometry.scan import Scan
+from facefit.geometry.transforms import Similarity
+from facefit.output.viewer import (
     PLOTLY_JS,
     ViewerItem,
     ViewerLayer,
     _encode,
     mesh_viewer_html,
 )
-from facefit.geometry.scan import Scan
-from facefit.geometry.transforms import Similarity
 
 
 def decode(entry: dict) -> np.ndarray:

@@ -4,7 +4,7 @@ A report is one HTML file: a summary table, then sections with a small metrics t
 interactive plotly figures (a 3D view of the fits over the scans, expression weights, poses,
 convergence), static PNG pictures (embedded as base64 data URIs) and notes. The figures
 need plotly.js, which is written once beside the report (``plotly.min.js``, see
-:mod:`facefit.fitting.viewer`) and loaded with a relative path: the report opens offline
+:mod:`facefit.output.viewer`) and loaded with a relative path: the report opens offline
 and from ``file://``; keep the two files together. A report without figures (as
 :func:`write_html_report` writes by default) needs nothing else.
 
@@ -28,7 +28,7 @@ import numpy as np
 
 from facefit._atomic import atomic_path
 from facefit.errors import InvalidInputError
-from facefit.fitting.viewer import PLOTLY_JS, VIEWER_JS
+from facefit.output.viewer import PLOTLY_JS, VIEWER_JS
 from facefit.render import camera_for, colorbar, hstack_images, png_bytes, render
 
 __all__ = [
@@ -198,7 +198,7 @@ def write_html_report(path: str | PathLike, *, title: str,
         Small print at the end (e.g. version, options, timings).
     plotly : bool
         The sections hold plotly figures: load ``plotly.min.js`` from beside the report
-        (write it with :func:`facefit.fitting.viewer.write_plotly_js`).
+        (write it with :func:`facefit.output.viewer.write_plotly_js`).
     """
     page = render_html(title=title, summary=summary, sections=sections, footer=footer,
                        plotly=plotly)
@@ -423,7 +423,7 @@ def _weights_figure(names: list[str], labels: list[str], weights: np.ndarray,
     """Grouped bars: per item (scan), the weight of every expression active in some item."""
     import plotly.graph_objects as go
 
-    from facefit.fitting.viewer import base_layout, figure_html
+    from facefit.output.viewer import base_layout, figure_html
 
     active = np.flatnonzero(np.abs(weights).max(axis=0) >= ACTIVE_WEIGHT)
     if active.size == 0:
@@ -442,7 +442,7 @@ def _history_figure(history: list[Mapping], scan_names: list[str], div_id: str) 
     both passes in a row; the energy, when the history records one, on a second axis."""
     import plotly.graph_objects as go
 
-    from facefit.fitting.viewer import base_layout, figure_html
+    from facefit.output.viewer import base_layout, figure_html
 
     if not history:
         return ""
@@ -492,7 +492,7 @@ def _file_links(files: Mapping[str, str]) -> str:
 
 def _personalization_viewer(result, vmax_mm: float) -> str:
     """The 3D view of every scan: generic (pass 1) and personalised (pass 2) side by side."""
-    from facefit.fitting.viewer import ViewerItem, ViewerLayer, mesh_viewer_html
+    from facefit.output.viewer import ViewerItem, ViewerLayer, mesh_viewer_html
 
     generic_faces = result.identity_model.faces
     fine_faces = result.model.faces
@@ -542,7 +542,7 @@ def write_personalization_report(result, folder: str | PathLike, *, stems: list[
     Path
         The ``report.html`` written.
     """
-    from facefit.fitting.viewer import write_plotly_js
+    from facefit.output.viewer import write_plotly_js
 
     folder = Path(folder)
     names = list(result.model.expression_names)
@@ -660,8 +660,8 @@ def _view_frames(result) -> list[int]:
 
 def _tracking_viewer(result, vmax_mm: float) -> str:
     from facefit.fitting.metrics import fit_to_scan_distances
-    from facefit.fitting.viewer import ViewerItem, ViewerLayer, mesh_viewer_html
     from facefit.geometry.closest import ClosestPoints
+    from facefit.output.viewer import ViewerItem, ViewerLayer, mesh_viewer_html
 
     faces = result.faces
     # model vertices that take part in the fit (masked regions drawn grey), when the result
@@ -690,7 +690,7 @@ def _tracking_figures(result) -> list[str]:
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    from facefit.fitting.viewer import base_layout, figure_html
+    from facefit.output.viewer import base_layout, figure_html
 
     names = [f.name for f in result.frames]
     x = np.arange(1, len(names) + 1)
@@ -761,7 +761,7 @@ def write_tracking_report(result, folder: str | PathLike,
     import json
 
     from facefit.fitting.outputs import unique_stems
-    from facefit.fitting.viewer import write_plotly_js
+    from facefit.output.viewer import write_plotly_js
 
     folder = Path(folder)
     stems = unique_stems(result.frames)

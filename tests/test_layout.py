@@ -1,7 +1,8 @@
 """The package's layering: no module imports another at load time that imports it back.
 
 Only module-level imports count (an import inside a function runs later, when both modules
-exist); a cycle among them makes import order matter and is where layers leak.
+exist); a cycle among them makes import order matter and is where layers leak. The model
+layer is held to more: no cycle even counting the imports inside functions.
 """
 
 from __future__ import annotations
@@ -14,22 +15,47 @@ import facefit
 PACKAGE = Path(facefit.__file__).parent
 
 
-def module_graph() -> dict[str, set[str]]:
-    """``{module: modules of facefit it imports at module level}``."""
+def package_modules() -> dict[str, Path]:
+    """``{dotted module name: source file}`` of every module in the package."""
     modules = {}
     for path in PACKAGE.rglob("*.py"):
         parts = ("facefit", *path.relative_to(PACKAGE).with_suffix("").parts)
         modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return modules
+
+
+def _import_nodes(tree: ast.Module, inside_functions: bool):
+    """The import statements of a module: its top level only, or every one (but not those
+    under ``if TYPE_CHECKING:``, which never run)."""
+    if not inside_functions:
+        yield from tree.body
+        return
+    stack = list(tree.body)
+    while stack:
+        node = stack.pop()
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            continue
+        yield node
+        stack.extend(ast.iter_child_nodes(node))
+
+
+def module_graph(*, inside_functions: bool = False) -> dict[str, set[str]]:
+    """``{module: modules of facefit it imports}``, at module level or also inside
+    functions. A module's own parent packages are left out: they are always imported
+    before it, so importing from them never makes a cycle."""
+    modules = package_modules()
     graph = {}
     for name, path in modules.items():
         deps = set()
-        for node in ast.parse(path.read_text(encoding="utf-8")).body:
+        for node in _import_nodes(ast.parse(path.read_text(encoding="utf-8")),
+                                  inside_functions):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("facefit"):
                 deps.add(node.module)
                 deps.update(f"{node.module}.{a.name}" for a in node.names)
             elif isinstance(node, ast.Import):
                 deps.update(a.name for a in node.names if a.name.startswith("facefit"))
-        graph[name] = {d for d in deps if d in modules and d != name}
+        graph[name] = {d for d in deps
+                       if d in modules and d != name and not name.startswith(d + ".")}
     return graph
 
 
@@ -64,3 +90,13 @@ def test_no_import_cycle_inside_the_package():
     graph = module_graph()
     assert "facefit.fitting.personalize" in graph and len(graph) > 40
     assert find_cycle(graph) is None, find_cycle(graph)
+
+
+def test_no_import_cycle_in_the_model_layer_even_inside_functions():
+    """``FaceModel.save`` uses the native format, which rebuilds models by their class tag
+    without importing the model classes: no lazy import runs back either."""
+    graph = module_graph(inside_functions=True)
+    models = {name: {d for d in deps if d.startswith("facefit.models")}
+              for name, deps in graph.items() if name.startswith("facefit.models")}
+    assert "facefit.models.native" in models["facefit.models.base"]
+    assert find_cycle(models) is None, find_cycle(models)

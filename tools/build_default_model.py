@@ -672,7 +672,7 @@ def read_mirror(wheel: Wheel, n_source: int) -> np.ndarray:
 
 def build_model(wheel_path: Path):
     """Build the default model from the wheel at ``wheel_path``; returns ``(model, info)``."""
-    from facefit.models.base import CoefficientPrior
+    from facefit.models.coefficients import CoefficientPrior
     from facefit.models.linear import LinearFaceModel
 
     wheel = Wheel(wheel_path)

@@ -192,7 +192,7 @@ def test_npz_bomb_claimed_sizes(tmp_path):
 def test_npz_bomb_real_ratio(tmp_path, monkeypatch):
     """A real high-ratio member (16 MiB of zeros in 16 kB) beyond the limit (lowered so
     the case stays small)."""
-    from facefit.models.formats import _files
+    from facefit.models import _files
 
     monkeypatch.setattr(_files, "MAX_NPZ_BYTES", 2**20)
     arrays = native_arrays()

@@ -4,7 +4,8 @@
 (``"default"``) or a path to any supported format and returns a :class:`FaceModel`.
 """
 
-from facefit.models.base import CoefficientPrior, FaceModel
+from facefit.models.base import FaceModel
+from facefit.models.coefficients import CoefficientPrior
 from facefit.models.linear import LinearFaceModel
 from facefit.models.multilinear import MultilinearFaceModel, hosvd_model
 from facefit.models.registry import BUILTIN_MODELS, load_model

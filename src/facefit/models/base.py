@@ -2,7 +2,13 @@
 
 Fitting, tracking and animation code only talks to :class:`FaceModel`; whether a model is
 linear (PCA identity + blendshape expressions) or multilinear (a Tucker core tensor) is an
-implementation detail of the subclass.
+implementation detail of the subclass. What callers may rely on is stated as a capability
+(:attr:`FaceModel.has_constant_jacobians`), never as a test of the model's :attr:`kind`.
+
+Each subclass describes its own data to the native file format
+(:mod:`facefit.models.native`): the per-vertex arrays it stores (:meth:`basis_arrays`,
+:attr:`basis_ndims`) and how to build a model from them (:meth:`from_basis_arrays`); it is
+registered under its :attr:`kind`, the tag the format stores, when the class is defined.
 
 Conventions
 -----------
@@ -16,15 +22,16 @@ Conventions
 from __future__ import annotations
 
 import copy
-import dataclasses
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from os import PathLike
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from facefit.errors import InvalidInputError
+from facefit.models.coefficients import CoefficientPrior
+from facefit.models.native import map_bases, register_model_class, save_native
 
 if TYPE_CHECKING:  # scipy.sparse costs ~0.15 s to import; only subdivision needs it
     import scipy.sparse as sp
@@ -35,75 +42,6 @@ def first_non_finite(array: np.ndarray) -> tuple[int, ...]:
     of an ``(N, 3, n)`` basis), for error messages."""
     return tuple(int(i) for i in np.unravel_index(int(np.argmin(np.isfinite(array))),
                                                   array.shape))
-
-
-@dataclasses.dataclass(frozen=True)
-class CoefficientPrior:
-    """Prior knowledge about a coefficient vector of length ``n``.
-
-    Attributes
-    ----------
-    sigma : (n,) float64
-        Standard deviation of a zero-mean Gaussian prior per coefficient, positive; ``inf``
-        where there is none.
-    lower, upper : (n,) float64
-        Hard bounds per coefficient, ``lower <= upper``; ``-inf`` / ``inf`` where unbounded.
-
-    Raises
-    ------
-    InvalidInputError
-        Unequal lengths, NaN, ``sigma <= 0`` or ``lower > upper``.
-    """
-
-    sigma: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-
-    @classmethod
-    def gaussian(cls, sigma: np.ndarray | Sequence[float]) -> CoefficientPrior:
-        """A zero-mean Gaussian prior without bounds (PCA coefficients)."""
-        sigma = np.asarray(sigma, dtype=np.float64).reshape(-1)
-        n = sigma.size
-        return cls(sigma, np.full(n, -np.inf), np.full(n, np.inf))
-
-    @classmethod
-    def bounded(cls, n: int, lower: float = 0.0, upper: float = 1.0) -> CoefficientPrior:
-        """Box bounds without a Gaussian prior (blendshape weights in ``[0, 1]``)."""
-        return cls(np.full(n, np.inf), np.full(n, float(lower)), np.full(n, float(upper)))
-
-    def __post_init__(self):
-        for name in ("sigma", "lower", "upper"):
-            object.__setattr__(self, name, np.asarray(getattr(self, name), np.float64).reshape(-1))
-        if not (self.sigma.shape == self.lower.shape == self.upper.shape):
-            raise InvalidInputError(
-                f"prior arrays must have equal lengths, got sigma {self.sigma.shape}, "
-                f"lower {self.lower.shape}, upper {self.upper.shape}"
-            )
-        for name in ("sigma", "lower", "upper"):
-            values = getattr(self, name)
-            if np.isnan(values).any():
-                raise InvalidInputError(f"prior {name} contains NaN (coefficient "
-                                        f"{int(np.flatnonzero(np.isnan(values))[0])})")
-        bad = np.flatnonzero(self.sigma <= 0)
-        if bad.size:
-            raise InvalidInputError(f"prior sigma must be positive (inf: no Gaussian prior), "
-                                    f"got {self.sigma[bad[0]]:g} for coefficient {bad[0]}")
-        bad = np.flatnonzero((self.lower > self.upper) | (self.lower == np.inf)
-                             | (self.upper == -np.inf))
-        if bad.size:
-            k = bad[0]
-            raise InvalidInputError(f"prior bounds of coefficient {k} are empty: lower "
-                                    f"{self.lower[k]:g} > upper {self.upper[k]:g}")
-
-    def __len__(self) -> int:
-        return self.sigma.size
-
-    def clip(self, coefficients: np.ndarray) -> np.ndarray:
-        """Project ``coefficients`` ``(n,)`` onto the bounds."""
-        return np.clip(coefficients, self.lower, self.upper)
-
-    def subset(self, index: np.ndarray) -> CoefficientPrior:
-        return CoefficientPrior(self.sigma[index], self.lower[index], self.upper[index])
 
 
 class FaceModel(ABC):
@@ -133,7 +71,20 @@ class FaceModel(ABC):
         JSON-serialisable provenance (name, source, licence, ...).
     """
 
-    kind: str = "abstract"
+    #: Short description of the model class ("linear", "multilinear"), shown by
+    #: ``facefit info`` and stored in native files as the tag of the class to rebuild.
+    kind: ClassVar[str] = "abstract"
+    #: True when the Jacobians do not depend on the coefficients (a linear model), so a fit
+    #: may compute them once; False when they must be re-evaluated at every step.
+    has_constant_jacobians: ClassVar[bool] = False
+    #: The per-vertex arrays of :meth:`basis_arrays` by entry name and their number of
+    #: dimensions, as the native format stores and checks them.
+    basis_ndims: ClassVar[Mapping[str, int]] = {}
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "kind" in cls.__dict__:  # a class with its own tag; subclasses of it share it
+            register_model_class(cls)
 
     def __init__(
         self,
@@ -268,8 +219,29 @@ class FaceModel(ABC):
     def expression_jacobian(self, identity=None, expression=None) -> np.ndarray:
         """``(N, 3, n_ex)`` derivative of :meth:`instance` with respect to the expression."""
 
-    # --------------------------------------------------------- derived models
+    # ------------------------------------------------------ per-vertex data
     @abstractmethod
+    def basis_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays besides the mean that define the model, by native-format entry name:
+        ``(N, ...)`` float64, one row per vertex (e.g. ``identity_basis`` ``(N, 3, n_id)``),
+        with the dimensions :attr:`basis_ndims` names. Not copies: do not modify them."""
+
+    @classmethod
+    @abstractmethod
+    def from_basis_arrays(cls, mean: np.ndarray, faces: np.ndarray,
+                          bases: Mapping[str, np.ndarray], **kwargs) -> FaceModel:
+        """A model of this class from its mean ``(N, 3)``, triangles ``(F, 3)`` and
+        :meth:`basis_arrays`; ``kwargs`` are the :class:`FaceModel` keywords (names, priors,
+        landmarks, regions, identity, metadata)."""
+
+    def _init_kwargs(self) -> dict[str, Any]:
+        """The :class:`FaceModel` keywords that rebuild this model's shared state."""
+        return dict(identity_names=self.identity_names, expression_names=self.expression_names,
+                    identity_prior=self.identity_prior, expression_prior=self.expression_prior,
+                    landmarks=self.landmarks, regions=self.regions, identity=self.identity,
+                    metadata=self.metadata)
+
+    # --------------------------------------------------------- derived models
     def _map_vertices(self, operator: sp.spmatrix, faces: np.ndarray) -> FaceModel:
         """A copy whose per-vertex data (mean and bases) are ``operator @ data``.
 
@@ -277,6 +249,9 @@ class FaceModel(ABC):
         ``faces`` the new ``(F', 3)`` triangles; names, priors and identity are kept. Used by
         :meth:`subdivided` (landmarks and regions are fixed up by the caller).
         """
+        return self.from_basis_arrays(operator @ self.mean, faces,
+                                      map_bases(operator, self.basis_arrays()),
+                                      **self._init_kwargs())
 
     def with_mean(self, mean: np.ndarray, *, identity=None,
                   metadata: Mapping[str, Any] | None = None) -> FaceModel:
@@ -346,6 +321,4 @@ class FaceModel(ABC):
     # -------------------------------------------------------------------- I/O
     def save(self, path: str | PathLike) -> None:
         """Write the model in facefit's native ``.npz`` (see :mod:`facefit.models.native`)."""
-        from facefit.models.native import save_native
-
         save_native(self, path)

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from typing import ClassVar
 
 import numpy as np
 
 from facefit.errors import InvalidInputError
 from facefit.models.base import FaceModel, first_non_finite
-
-if TYPE_CHECKING:
-    import scipy.sparse as sp
 
 
 class LinearFaceModel(FaceModel):
@@ -32,6 +30,8 @@ class LinearFaceModel(FaceModel):
     """
 
     kind = "linear"
+    has_constant_jacobians = True
+    basis_ndims: ClassVar[Mapping[str, int]] = {"identity_basis": 3, "expression_basis": 3}
 
     def __init__(self, mean, faces, identity_basis, expression_basis, **kwargs):
         mean = np.asarray(mean, dtype=np.float64)
@@ -76,18 +76,9 @@ class LinearFaceModel(FaceModel):
         self.expression_vector(expression)
         return self.expression_basis
 
-    def _map_vertices(self, operator: sp.spmatrix, faces: np.ndarray) -> LinearFaceModel:
-        n_new = operator.shape[0]
+    def basis_arrays(self) -> dict[str, np.ndarray]:
+        return {"identity_basis": self.identity_basis, "expression_basis": self.expression_basis}
 
-        def apply(basis: np.ndarray) -> np.ndarray:
-            n = basis.shape[2]
-            return (operator @ basis.reshape(self.n_vertices, 3 * n)).reshape(n_new, 3, n)
-
-        return LinearFaceModel(
-            operator @ self.mean, faces, apply(self.identity_basis),
-            apply(self.expression_basis),
-            identity_names=self.identity_names, expression_names=self.expression_names,
-            identity_prior=self.identity_prior, expression_prior=self.expression_prior,
-            landmarks=self.landmarks, regions=self.regions, identity=self.identity,
-            metadata=self.metadata,
-        )
+    @classmethod
+    def from_basis_arrays(cls, mean, faces, bases, **kwargs) -> LinearFaceModel:
+        return cls(mean, faces, bases["identity_basis"], bases["expression_basis"], **kwargs)

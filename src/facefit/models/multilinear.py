@@ -12,16 +12,14 @@ the coefficients of a neutral training expression: :attr:`MultilinearFaceModel.n
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Mapping, Sequence
+from typing import ClassVar
 
 import numpy as np
 
 from facefit.errors import InvalidInputError
-from facefit.models.base import CoefficientPrior, FaceModel, first_non_finite
-
-if TYPE_CHECKING:
-    import scipy.sparse as sp
+from facefit.models.base import FaceModel, first_non_finite
+from facefit.models.coefficients import CoefficientPrior
 
 
 class MultilinearFaceModel(FaceModel):
@@ -46,6 +44,8 @@ class MultilinearFaceModel(FaceModel):
     """
 
     kind = "multilinear"
+    has_constant_jacobians = False  # the identity Jacobian depends on ψ, and vice versa
+    basis_ndims: ClassVar[Mapping[str, int]] = {"core": 4}
 
     def __init__(self, mean, faces, core, *, neutral_expression=None, **kwargs):
         mean = np.asarray(mean, dtype=np.float64)
@@ -99,17 +99,15 @@ class MultilinearFaceModel(FaceModel):
         self.expression_vector(expression)
         return (theta @ self._flat_core()).reshape(self.n_vertices, 3, self.n_expression)
 
-    def _map_vertices(self, operator: sp.spmatrix, faces: np.ndarray) -> MultilinearFaceModel:
-        n_new = operator.shape[0]
-        core = (operator @ self.core.reshape(self.n_vertices, -1)).reshape(
-            n_new, 3, self.n_identity, self.n_expression)
-        return MultilinearFaceModel(
-            operator @ self.mean, faces, core, neutral_expression=self.neutral_expression,
-            identity_names=self.identity_names, expression_names=self.expression_names,
-            identity_prior=self.identity_prior, expression_prior=self.expression_prior,
-            landmarks=self.landmarks, regions=self.regions, identity=self.identity,
-            metadata=self.metadata,
-        )
+    def basis_arrays(self) -> dict[str, np.ndarray]:
+        return {"core": self.core}
+
+    @classmethod
+    def from_basis_arrays(cls, mean, faces, bases, **kwargs) -> MultilinearFaceModel:
+        return cls(mean, faces, bases["core"], **kwargs)
+
+    def _init_kwargs(self) -> dict:
+        return dict(super()._init_kwargs(), neutral_expression=self.neutral_expression)
 
 
 def hosvd_model(

@@ -9,6 +9,7 @@ key                         dtype, shape                meaning
 ``format``                  str scalar                  ``"facefit-model"``
 ``format_version``          int scalar                  ``1``
 ``kind``                    str scalar                  ``"linear"`` or ``"multilinear"``
+                                                        (the model class, see below)
 ``mean``                    float (N, 3)                mean shape ``S``, mm
 ``faces``                   int (F, 3)                  triangles, 0-based
 ``identity_basis``          float (N, 3, n_id)          linear only: ``U``
@@ -42,6 +43,12 @@ was saved: bit for bit where the coarse bases are exactly representable in the f
 dtype (a personalised default model in float32), else within that dtype's rounding (as a
 dense file would be). :func:`save_native` writes this form whenever the bases are such an
 interpolation (checked, not assumed), and version 1 otherwise; files of both versions load.
+
+The format knows no model class: each :class:`~facefit.models.base.FaceModel` subclass is
+registered here under its ``kind`` when it is defined (:func:`register_model_class`), says
+which per-vertex arrays it stores (``basis_arrays`` / ``basis_ndims``) and builds itself
+from them (``from_basis_arrays``); a file's ``kind`` picks the class. This module imports
+nothing of the model classes, so ``FaceModel.save`` can use it without an import cycle.
 """
 
 from __future__ import annotations
@@ -50,12 +57,18 @@ import json
 import zipfile
 from os import PathLike
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from facefit._atomic import atomic_path
 from facefit.errors import FileFormatError
-from facefit.models.base import CoefficientPrior, FaceModel
+from facefit.models.coefficients import CoefficientPrior
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
+
+    from facefit.models.base import FaceModel
 
 FORMAT_NAME = "facefit-model"
 FORMAT_VERSION = 2
@@ -63,14 +76,46 @@ FORMAT_VERSION = 2
 MAX_BASIS_LEVELS = 5
 
 
+#: The model class of each ``kind`` tag, filled as the classes are defined.
+_MODEL_CLASSES: dict[str, type[FaceModel]] = {}
+
+
+def register_model_class(cls: type[FaceModel]) -> None:
+    """Make files of kind ``cls.kind`` load as ``cls`` (called by ``FaceModel`` for each
+    subclass that sets its own ``kind``).
+
+    Raises
+    ------
+    TypeError
+        When another class already has that tag.
+    """
+    known = _MODEL_CLASSES.get(cls.kind)
+    if known is not None and (known.__module__, known.__qualname__) != (cls.__module__,
+                                                                        cls.__qualname__):
+        raise TypeError(f"model kind {cls.kind!r} is taken by {known.__qualname__}")
+    _MODEL_CLASSES[cls.kind] = cls
+
+
+def _known_kinds() -> str:
+    return " or ".join(repr(kind) for kind in sorted(_MODEL_CLASSES))
+
+
+def map_bases(operator: sp.spmatrix, bases: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per-vertex arrays ``(N, ...)`` mapped by a sparse ``(N', N)`` vertex operator.
+
+    The one place they are mapped (:meth:`FaceModel.subdivided` and the version-2 loader
+    both use it), so the bases a file rebuilds equal the subdivided model's bit for bit.
+    """
+    return {key: (operator @ value.reshape(len(value), -1)).reshape(operator.shape[0],
+                                                                    *value.shape[1:])
+            for key, value in bases.items()}
+
+
 def _basis_arrays(model: FaceModel) -> dict[str, np.ndarray]:
     """The per-vertex bases of ``model`` by entry name (``(N, ...)`` float64)."""
-    if model.kind == "linear":
-        return {"identity_basis": model.identity_basis,
-                "expression_basis": model.expression_basis}
-    if model.kind == "multilinear":
-        return {"core": model.core}
-    raise TypeError(f"cannot save a model of kind {model.kind!r}")
+    if _MODEL_CLASSES.get(model.kind) is None:
+        raise TypeError(f"cannot save a model of kind {model.kind!r}")
+    return model.basis_arrays()
 
 
 def _subdivide_bases(bases: dict[str, np.ndarray], faces: np.ndarray, levels: int
@@ -84,11 +129,8 @@ def _subdivide_bases(bases: dict[str, np.ndarray], faces: np.ndarray, levels: in
     from facefit.geometry.subdivision import midpoint_subdivision
 
     for _ in range(levels):
-        n = len(next(iter(bases.values())))
-        operator, faces = midpoint_subdivision(faces, n)
-        bases = {key: (operator @ value.reshape(n, -1)).reshape(operator.shape[0],
-                                                                *value.shape[1:])
-                 for key, value in bases.items()}
+        operator, faces = midpoint_subdivision(faces, len(next(iter(bases.values()))))
+        bases = map_bases(operator, bases)
     return bases, faces
 
 
@@ -218,9 +260,7 @@ def load_native(path: str | PathLike) -> FaceModel:
         When the file is not a facefit model, is truncated or corrupted, or holds missing,
         mistyped or inconsistent arrays; the message names the file and the entry.
     """
-    from facefit.models.formats._files import blamed_on, read_npz
-    from facefit.models.linear import LinearFaceModel
-    from facefit.models.multilinear import MultilinearFaceModel
+    from facefit.models._files import blamed_on, read_npz
 
     path = Path(path)
     arrays = read_npz(path)
@@ -247,8 +287,9 @@ def load_native(path: str | PathLike) -> FaceModel:
         raise FileFormatError(path, f"format version {version} is newer than this facefit "
                                     f"(reads up to {FORMAT_VERSION})")
     kind = text("kind")
-    if kind not in ("linear", "multilinear"):
-        raise FileFormatError(path, f"expected kind 'linear' or 'multilinear', found {kind!r}")
+    model_class = _MODEL_CLASSES.get(kind)
+    if model_class is None:
+        raise FileFormatError(path, f"expected kind {_known_kinds()}, found {kind!r}")
 
     def need(key: str, kinds: str = "fiu", ndim: int | None = None) -> np.ndarray:
         if key not in arrays:
@@ -294,15 +335,10 @@ def load_native(path: str | PathLike) -> FaceModel:
             metadata=metadata,
         )
         mean, faces = need("mean", ndim=2), need("faces", "iu", 2)
-        bases = ({"identity_basis": need("identity_basis", ndim=3),
-                  "expression_basis": need("expression_basis", ndim=3)}
-                 if kind == "linear" else {"core": need("core", ndim=4)})
+        bases = {key: need(key, ndim=ndim) for key, ndim in model_class.basis_ndims.items()}
         if version >= 2 and "basis_levels" in arrays:
             bases = _rebuilt_bases(path, arrays, need, bases, faces, len(mean))
-        if kind == "linear":
-            return LinearFaceModel(mean, faces, bases["identity_basis"],
-                                   bases["expression_basis"], **common)
-        return MultilinearFaceModel(mean, faces, bases["core"], **common)
+        return model_class.from_basis_arrays(mean, faces, bases, **common)
 
 
 def _rebuilt_bases(path: Path, arrays: dict, need, bases: dict[str, np.ndarray],

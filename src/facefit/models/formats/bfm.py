@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from facefit.errors import FileFormatError
-from facefit.models.base import CoefficientPrior
-from facefit.models.formats._files import blamed_on
+from facefit.models._files import blamed_on
+from facefit.models.coefficients import CoefficientPrior
 from facefit.models.linear import LinearFaceModel
 
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"

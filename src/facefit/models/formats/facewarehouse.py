@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from facefit.errors import FileFormatError, InvalidInputError
-from facefit.models.base import CoefficientPrior
+from facefit.models.coefficients import CoefficientPrior
 from facefit.models.formats._binary import BinaryReader, read_bytes
 from facefit.models.formats.obj import read_obj
 from facefit.models.multilinear import MultilinearFaceModel

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from facefit.errors import FileFormatError, InvalidInputError
-from facefit.models.base import CoefficientPrior
+from facefit.models._files import blamed_on, read_npz
+from facefit.models.coefficients import CoefficientPrior
 from facefit.models.formats._binary import read_bytes
-from facefit.models.formats._files import blamed_on, read_npz
 from facefit.models.linear import LinearFaceModel
 
 M_TO_MM = 1000.0

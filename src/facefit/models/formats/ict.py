@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from facefit.errors import FileFormatError, InvalidInputError
-from facefit.models.base import CoefficientPrior
-from facefit.models.formats._files import blamed_on, read_npz
+from facefit.models._files import blamed_on, read_npz
+from facefit.models.coefficients import CoefficientPrior
 from facefit.models.formats.obj import parse_obj_vertices, read_obj
 from facefit.models.linear import LinearFaceModel
 

@@ -34,9 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from facefit.errors import FileFormatError
-from facefit.models.base import CoefficientPrior
+from facefit.models._files import blamed_on
+from facefit.models.coefficients import CoefficientPrior
 from facefit.models.formats._binary import BinaryReader, read_bytes
-from facefit.models.formats._files import blamed_on
 from facefit.models.linear import LinearFaceModel
 
 log = logging.getLogger(__name__)

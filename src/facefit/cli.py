@@ -545,7 +545,8 @@ def track_command(
     import numpy as np
 
     from facefit.fitting.outputs import check_output_folder
-    from facefit.fitting.tracking import TrackOptions, expand_frames, track, write_tracking
+    from facefit.fitting.tracking import TrackOptions, expand_frames, track
+    from facefit.output.tracking import write_tracking
 
     started = time.perf_counter()
     _setup_logging(verbose)

@@ -20,16 +20,14 @@ from facefit.errors import FacefitError, InvalidInputError
 from facefit.fitting.metrics import points_to_surface
 from facefit.fitting.personalize import personalize
 from facefit.fitting.tracking import (
-    POSE_COLUMNS,
     TrackingResult,
     expand_frames,
     track,
-    write_coefficients_csv,
-    write_tracking,
 )
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models import hosvd_model
+from facefit.output.tracking import POSE_COLUMNS, write_coefficients_csv, write_tracking
 
 UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 

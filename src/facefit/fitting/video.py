@@ -730,7 +730,7 @@ def write_video_coefficients(result: VideoTrackingResult, path: str | PathLike) 
     """``coefficients.csv`` in facefit's schema (``frame``, ``time``, the pose, one column per
     expression); the pose maps model millimetres into the camera frame (mm), scale 1."""
     from facefit._atomic import atomic_path
-    from facefit.fitting.tracking import POSE_COLUMNS
+    from facefit.output.tracking import POSE_COLUMNS
 
     header = ["frame", "time", *POSE_COLUMNS, *result.expression_names]
     table = np.column_stack([result.times, np.ones(len(result.times)), result.rotvecs,

@@ -328,3 +328,14 @@ def find_coverage_targets(index: ClosestPoints, pose: Similarity, samples: Cover
     length = np.linalg.norm(normals, axis=1)
     normals[length > 0] /= length[length > 0, None]
     return CoverageTargets(weights, targets, normals, int(np.count_nonzero(ok)))
+
+
+def annealed(start: float, stop: float, step: int, steps: int) -> float:
+    """Geometric interpolation from ``start`` (step 0) to ``stop`` (step ``steps − 1``).
+
+    The schedule of the correspondence thresholds and robust scales over a fit's
+    iterations: wide while the fit is far off, tight once it has settled.
+    """
+    if steps <= 1:
+        return float(stop)
+    return float(start * (stop / start) ** (step / (steps - 1)))

@@ -20,13 +20,13 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from facefit.fitting.bounded_qp import solve_bounded_quadratic
-from facefit.fitting.correspondences import candidate_mask, find_correspondences
+from facefit.fitting.correspondences import annealed, candidate_mask, find_correspondences
 from facefit.fitting.priors import (
     exclusive_pairs,
     exclusive_pins,
+    expression_bounds,
     expression_precision,
     expression_sparsity,
-    frozen_mask,
 )
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import Scan
@@ -137,10 +137,7 @@ class FrameFitter:
         self.sub_candidates = np.ones(len(self.subset), dtype=bool)
         self.precision = expression_precision(model, settings.expression_prior_weight)
         self.sparsity = expression_sparsity(model, settings.expression_sparsity)
-        prior = model.expression_prior
-        self.lower, self.upper = prior.lower.copy(), prior.upper.copy()
-        frozen = frozen_mask(model.expression_names, settings.frozen_expressions)
-        self.lower[frozen] = self.upper[frozen] = 0.0
+        self.lower, self.upper = expression_bounds(model, settings.frozen_expressions)
         self.pairs = exclusive_pairs(model.expression_names)
         # triangles around the subset, in local vertex numbering, and their incidence
         member = np.zeros(model.n_vertices, dtype=bool)
@@ -201,8 +198,7 @@ class FrameFitter:
         for it in range(iterations):
             normals = self.subset_normals(psi)
             points = self.sub_base + self.sub_jacobian @ psi
-            max_distance = s.max_distance[0] * (s.max_distance[1] / s.max_distance[0]) ** (
-                it / max(iterations - 1, 1))
+            max_distance = annealed(*s.max_distance, it, iterations)
             corr = find_correspondences(points, normals, pose, index,
                                         candidates=self.sub_candidates,
                                         max_distance=max_distance,

@@ -98,3 +98,13 @@ def expression_sparsity(model: FaceModel, weight: float) -> np.ndarray:
     """
     lower = model.expression_prior.lower
     return np.where(np.isfinite(lower) & (lower >= 0), float(weight), 0.0)
+
+
+def expression_bounds(model: FaceModel, frozen: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)``, each ``(n_ex,)``: the model's expression bounds, with the units
+    matching the ``frozen`` patterns (see :func:`frozen_mask`) held at 0."""
+    lower = model.expression_prior.lower.copy()
+    upper = model.expression_prior.upper.copy()
+    held = frozen_mask(model.expression_names, frozen)
+    lower[held] = upper[held] = 0.0
+    return lower, upper

@@ -15,31 +15,31 @@ well posed; leaving it out makes a frame cost a few small dense solves.
 from __future__ import annotations
 
 import dataclasses
-import glob
 import logging
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from os import PathLike
-from pathlib import Path
 
 import numpy as np
 
 from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
-from facefit.errors import FacefitError, FittingError, InvalidInputError
-from facefit.fitting.checks import check_scan_size
+from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
 from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
 from facefit.fitting.initialization import automatic_poses, landmark_pose
+from facefit.fitting.inputs import (
+    ScanInput,
+    expand_frames,
+    in_scan_units,
+    read_scan_input,
+    require_ibug68,
+)
 from facefit.fitting.metrics import distance_summary, fit_to_scan_distances
 from facefit.fitting.priors import DEFAULT_FROZEN_EXPRESSIONS
-from facefit.geometry.alignment import (
-    landmark_rows,
-    read_landmarks,
-)
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.scan import Scan, load_scan
+from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
@@ -57,9 +57,6 @@ MIN_ACCEPTED = 0.3
 #: another person at 1.2 mm or more.
 PLAUSIBLE_MEDIAN_MM = 0.8
 PLAUSIBLE_ACCEPTED = 0.6
-
-SCAN_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf", ".xyz")
-
 
 @dataclasses.dataclass(frozen=True)
 class TrackOptions(KeywordOptions):
@@ -160,7 +157,7 @@ class FrameFit:
 
     def vertices_in_scan_units(self) -> np.ndarray:
         """The fitted mesh ``(N, 3)`` in the frame's own frame and file units."""
-        return self.pose.apply(self.vertices) / self.scan.to_mm
+        return in_scan_units(self.scan, self.pose, self.vertices)
 
 
 @dataclasses.dataclass
@@ -183,42 +180,6 @@ class TrackingResult:
     def expressions(self) -> np.ndarray:
         """``(T, n_ex)`` expression weights."""
         return np.stack([f.expression for f in self.frames])
-
-
-def expand_frames(items: Sequence[str | PathLike]) -> list[Path]:
-    """Frame files from files, folders (their scan files) and glob patterns, in name order.
-
-    Raises
-    ------
-    FacefitError
-        When an item matches nothing.
-    """
-    paths: list[Path] = []
-    for item in items:
-        path = Path(item)
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
-            if not found:
-                raise FacefitError(f"{path}: folder holds no scan files "
-                                   f"({', '.join(SCAN_SUFFIXES)})")
-            paths.extend(found)
-        elif path.exists():
-            paths.append(path)
-        else:
-            matches = sorted(Path(p) for p in glob.glob(str(item)))
-            if not matches:
-                raise FacefitError(f"{item}: no such file, folder or matching pattern")
-            paths.extend(matches)
-    return paths
-
-
-def _landmarks_for(landmarks, k: int):
-    if landmarks is None:
-        return None
-    item = landmarks[k]
-    if item is None:
-        return None
-    return read_landmarks(item) if isinstance(item, (str, PathLike)) else np.asarray(item, float)
 
 
 @single_threaded_blas
@@ -272,19 +233,20 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
     # frame k's fit: only the fits themselves run one after the other.
     finished = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-frames") as helper:
-        ahead = helper.submit(_prepare_frame, sources[0], units, None)
+        ahead = helper.submit(_prepare_frame, model, sources, landmarks, 0, units, None)
         for k in range(len(sources)):
             t0 = time.perf_counter()
-            scan, index = ahead.result()
+            frame = ahead.result()
             if k + 1 < len(sources):
                 hint = (None if pose is None
                         else pose.apply(fitter.sub_base + fitter.sub_jacobian @ psi))
-                ahead = helper.submit(_prepare_frame, sources[k + 1], units, hint)
-            fit = _track_frame(k, scan, index, model, fitter, opts, landmarks, pose, psi)
+                ahead = helper.submit(_prepare_frame, model, sources, landmarks, k + 1, units,
+                                      hint)
+            fit = _track_frame(frame, model, fitter, opts, pose, psi)
             fit.metrics["seconds"] = time.perf_counter() - t0
             pose, psi = fit.pose, fit.expression
             warnings.extend(fit.warnings)
-            finished.append(helper.submit(_measure_frame, fit, index, fitter))
+            finished.append(helper.submit(_measure_frame, fit, frame.index, fitter))
             if progress:
                 progress("tracking", k + 1, len(sources))
         fits = [done.result() for done in finished]
@@ -292,36 +254,34 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
                           time.perf_counter() - t_start, warnings, fitter.candidates)
 
 
-def _prepare_frame(source: Scan | Path, units: str, hint: np.ndarray | None
-                   ) -> tuple[Scan, ClosestPoints]:
-    """A frame read (unless given as a Scan) and indexed; for a point cloud, the normals
-    and rims of the points closest to ``hint`` ``(S, 3)`` (where the face is expected, scan
-    frame, mm) computed ahead (the fit computes any others it needs: same values)."""
-    scan = source if isinstance(source, Scan) else load_scan(source, units=units)
-    index = ClosestPoints.from_scan(scan)
-    cloud = scan.own_neighbourhoods() if scan.is_point_cloud else None
+def _prepare_frame(model: FaceModel, sources: Sequence, landmarks, k: int, units: str,
+                   hint: np.ndarray | None) -> ScanInput:
+    """Frame ``k`` read (unless given as a Scan), checked and indexed with its landmarks;
+    for a point cloud, the normals and rims of the points closest to ``hint`` ``(S, 3)``
+    (where the face is expected, scan frame, mm) computed ahead (the fit computes any
+    others it needs: same values)."""
+    frame = read_scan_input(sources[k], None if landmarks is None else landmarks[k], model,
+                            units=units, position=k, prefix="frame", digits=5)
+    cloud = frame.scan.own_neighbourhoods() if frame.scan.is_point_cloud else None
     if hint is not None and cloud is not None and np.all(np.isfinite(hint)):
-        cloud.ensure(index.nearest_vertex(hint)[1])
-    return scan, index
+        cloud.ensure(frame.index.nearest_vertex(hint)[1])
+    return frame
 
 
-def _track_frame(k: int, scan: Scan, index: ClosestPoints, model: FaceModel,
-                 fitter: FrameFitter, opts: TrackOptions, landmarks, pose: Similarity | None,
-                 psi: np.ndarray) -> FrameFit:
-    """Fit frame ``k`` from the previous ``pose`` and ``psi`` (``pose`` None: the first
-    frame). The :class:`FrameFit` has its pose, expression, warnings and ``reinitialised``;
+def _track_frame(frame: ScanInput, model: FaceModel, fitter: FrameFitter, opts: TrackOptions,
+                 pose: Similarity | None, psi: np.ndarray) -> FrameFit:
+    """Fit a frame from the previous ``pose`` and ``psi`` (``pose`` None: the first frame).
+    The :class:`FrameFit` has its pose, expression, warnings and ``reinitialised``;
     :func:`_measure_frame` adds the mesh and the distances."""
-    name = scan.path.stem if scan.path is not None else f"frame{k:05d}"
-    where = scan.path or name
-    check_scan_size(scan, model, str(where))
-    frame_landmarks = _landmarks_for(landmarks, k)
+    scan, index, name, where = frame.scan, frame.index, frame.name, frame.where
+    frame_landmarks = frame.landmarks
     result = None
     if pose is not None and frame_landmarks is None:
         result = fitter.fit(index, scan, pose, psi, psi, opts.iterations)
     # a warm start must fit well on most of the face, else the frame starts afresh
     reinitialised = result is None or not _plausible(result, opts.warm_start_max_median)
     if reinitialised:
-        starts = _initial_frame_poses(model, scan, frame_landmarks, index, opts.fit_scale)
+        starts = _initial_frame_poses(model, frame, opts.fit_scale)
         # a fresh start is a new take: no temporal pull towards the previous frame
         fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations)
         if result is None or fresh.score < result.score:
@@ -360,14 +320,10 @@ def _plausible(result, max_median: float) -> bool:
     return result.median <= max_median and result.accepted >= PLAUSIBLE_ACCEPTED
 
 
-def _initial_frame_poses(model: FaceModel, scan: Scan, landmarks, index: ClosestPoints,
-                         with_scale: bool) -> list[Similarity]:
+def _initial_frame_poses(model: FaceModel, frame: ScanInput, with_scale: bool
+                         ) -> list[Similarity]:
     """Candidate starts of a frame: from its landmarks, else the automatic alignment's."""
-    if landmarks is not None:
-        if "ibug68" not in model.landmarks:
-            raise InvalidInputError(f"landmarks given but model {model.name!r} has no 'ibug68'")
-        landmark_rows(len(landmarks))
-        return [landmark_pose(model, landmarks * scan.to_mm, with_scale=with_scale)]
-    return automatic_poses(model, scan, index, str(scan.path or "frame"),
-                           with_scale=with_scale)
-
+    if frame.landmarks is not None:
+        require_ibug68(model)
+        return [landmark_pose(model, frame.landmarks, with_scale=with_scale)]
+    return automatic_poses(model, frame.scan, frame.index, frame.where, with_scale=with_scale)

@@ -531,7 +531,7 @@ class _Fitter:
             return self._constant_jacobians
         result = Jacobians(self.source.identity_jacobian(identity, expression),
                            self.source.expression_jacobian(identity, expression), self.lift)
-        if self.model.kind == "linear":
+        if self.model.has_constant_jacobians:
             self._constant_jacobians = result
         return result
 
@@ -554,7 +554,7 @@ class _Fitter:
         pinned[n_id:] = np.where(pins.ravel(), 0.0, np.nan)
         if self.fixed_identity:
             pinned[:n_id] = identity
-        if self.model.kind != "linear":
+        if not self.model.has_constant_jacobians:
             if it % 2 == 0:
                 pinned[n_id:] = stacked[n_id:]   # identity step: expressions pinned
             else:

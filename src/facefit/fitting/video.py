@@ -489,16 +489,11 @@ def estimate_identity(fitter: LandmarkFitter, observations: dict[int, np.ndarray
             g_off -= ridge * fitter.offsets
             fitter.offsets = fitter.offsets + np.linalg.solve(h_off, g_off[..., None])[..., 0]
         fitter.set_identity(theta)
-        if identity and model_is_multilinear(fitter.model):
+        if identity and not fitter.model.has_constant_jacobians:
             id_basis = fitter.identity_basis()
         states = {k: fitter.fit(observations[k], states[k], None, opts.iterations)[0]
                   for k in keys}
     return theta
-
-
-def model_is_multilinear(model: FaceModel) -> bool:
-    """Whether the identity Jacobian changes with the coefficients."""
-    return model.kind != "linear"
 
 
 def _interpolate(times: np.ndarray, known: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -565,7 +560,7 @@ def track_video(model: FaceModel | str | PathLike, video: str | PathLike, *,
     mode = opts.identity
     if mode == "auto":
         mode = "fixed" if _uses_fitted_identity(model) else "video"
-    if mode == "video" and model.kind != "linear":
+    if mode == "video" and not model.has_constant_jacobians:
         log.info("identity estimation needs a linear model; keeping %s's identity", model.name)
         mode = "fixed"
     total = source.n_frames or 0

@@ -614,8 +614,9 @@ def track_video_command(
     import numpy as np
 
     from facefit.fitting.outputs import check_output_folder
-    from facefit.fitting.video import VideoOptions, track_video, write_video_tracking
+    from facefit.fitting.video import VideoOptions, track_video
     from facefit.models import load_model
+    from facefit.output.video import write_video_tracking
     from facefit.video.detector import import_mediapipe
     from facefit.video.source import import_av
 

@@ -94,3 +94,24 @@ def scan_to_fit_distances(scan: Scan, fit_vertices: np.ndarray, fit_faces: np.nd
         points = points[np.sort(rng.choice(len(points), MAX_SCAN_SAMPLES, replace=False))]
     _, _, _, on_border, distance = ClosestPoints(fit_vertices, fit_faces).locate(points)
     return distance[~on_border]
+
+
+def landmark_residuals(given: np.ndarray, fitted: np.ndarray) -> dict:
+    """Distances (mm) between given landmarks and a fit's own, both ``(68, 3)`` in iBUG
+    order and one frame, NaN where undefined.
+
+    Returns
+    -------
+    dict
+        ``median`` and ``max`` over the defined rows, ``inner51_median`` over the rows past
+        the 17 jaw-contour points (``None`` without any), ``per_landmark``: 68 distances
+        (``None`` where undefined), rounded to µm.
+    """
+    residual = np.linalg.norm(fitted - given, axis=1)
+    defined = np.isfinite(residual)
+    inner = defined & (np.arange(len(residual)) >= 17)
+    return {"median": float(np.median(residual[defined])),
+            "inner51_median": float(np.median(residual[inner])) if inner.any() else None,
+            "max": float(np.max(residual[defined])),
+            "per_landmark": [None if not np.isfinite(r) else round(float(r), 3)
+                             for r in residual]}

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facefit.geometry.alignment import align_automatically, align_from_landmarks, read_landmarks
+from facefit.geometry.alignment import align_automatically, align_from_landmarks
 from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.landmarks import read_landmarks
 from facefit.geometry.scan import load_scan
 from facefit.geometry.transforms import Similarity
 

@@ -37,7 +37,8 @@ import numpy as np
 from facefit.fitting.metrics import distance_summary, points_to_surface
 from facefit.fitting.outputs import write_personalization
 from facefit.fitting.personalize import personalize
-from facefit.geometry.alignment import align_from_landmarks, read_landmarks
+from facefit.geometry.alignment import align_from_landmarks
+from facefit.geometry.landmarks import read_landmarks
 from facefit.geometry.scan import load_scan
 from facefit.models import load_model
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from facefit.geometry.alignment import read_landmarks
+from facefit.geometry.landmarks import read_landmarks
 from facefit.geometry.scan import load_scan
 
 REPO = Path(__file__).resolve().parents[1]

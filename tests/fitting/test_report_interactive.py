@@ -144,7 +144,7 @@ def test_attach_landmarks_in_mm_and_ibug_order(tmp_path):
     from types import SimpleNamespace
 
     from facefit.fitting.report import attach_landmarks
-    from facefit.geometry.alignment import INNER51_ROWS
+    from facefit.geometry.landmarks import INNER51_ROWS
 
     rng = np.random.default_rng(3)
     inner = rng.uniform(-0.05, 0.05, size=(51, 3))  # a 51-point file, in metres

@@ -1,4 +1,4 @@
-"""Landmark reading, landmark alignment, robust ICP and automatic alignment."""
+"""Landmark alignment and automatic alignment."""
 
 from __future__ import annotations
 
@@ -6,88 +6,14 @@ import json
 
 import numpy as np
 import pytest
-import trimesh
+from _geometry_helpers import bumpy_half_head
 from scipy.spatial.transform import Rotation
 
-from facefit.errors import FileFormatError, FittingError, InvalidInputError
-from facefit.geometry.alignment import (
-    align_automatically,
-    align_from_landmarks,
-    icp_similarity,
-    landmark_rows,
-    read_landmarks,
-)
+from facefit.geometry.alignment import align_automatically, align_from_landmarks
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.scan import Scan, load_scan, vertex_normals
+from facefit.geometry.landmarks import landmark_rows, read_landmarks
+from facefit.geometry.scan import Scan, load_scan
 from facefit.geometry.transforms import Similarity
-
-
-def bumpy_half_head(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """An asymmetric, head-sized open surface (front of a bumpy ellipsoid), in mm."""
-    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
-    v = sphere.vertices * [75.0, 100.0, 90.0]
-    d = sphere.vertices
-    rng = np.random.default_rng(seed)
-    bumps = np.zeros(len(v))
-    for _ in range(6):  # a few smooth lobes: a "nose", "brows", "cheeks"
-        c = rng.normal(size=3)
-        c[2] = abs(c[2]) + 0.5
-        c /= np.linalg.norm(c)
-        bumps += rng.uniform(15, 30) * np.exp(-np.sum((d - c) ** 2, 1) / 0.08)
-    v = v + d * bumps[:, None]
-    keep = sphere.triangles_center[:, 2] > -0.2
-    used = np.unique(sphere.faces[keep])
-    remap = np.full(len(v), -1)
-    remap[used] = np.arange(len(used))
-    return v[used], remap[sphere.faces[keep]]
-
-
-def test_read_landmarks_formats(tmp_path):
-    pts = np.random.default_rng(0).normal(scale=40.0, size=(68, 3))  # spread like a face
-    txt = tmp_path / "a.txt"
-    np.savetxt(txt, pts)
-    np.testing.assert_allclose(read_landmarks(txt), pts, atol=1e-12)
-    npy = tmp_path / "a.npy"
-    np.save(npy, pts[17:])
-    np.testing.assert_allclose(read_landmarks(npy), pts[17:])
-    pp = tmp_path / "a.pp"
-    rows = "\n".join(
-        f'<point x="{x}" y="{y}" z="{z}" active="{0 if i == 3 else 1}" name="{i}"/>'
-        for i, (x, y, z) in enumerate(pts[:51])
-    )
-    pp.write_text(f"<!DOCTYPE PickedPoints>\n<PickedPoints>\n{rows}\n</PickedPoints>\n")
-    got = read_landmarks(pp)
-    assert got.shape == (51, 3)
-    assert np.isnan(got[3]).all()  # inactive point keeps its row
-    np.testing.assert_allclose(np.delete(got, 3, 0), np.delete(pts[:51], 3, 0))
-
-
-def test_read_landmarks_errors(tmp_path):
-    with pytest.raises(FileFormatError, match="not found"):
-        read_landmarks(tmp_path / "none.txt")
-    bad = tmp_path / "bad.txt"
-    bad.write_text("1 2\n3 4\n")
-    with pytest.raises(FileFormatError, match=r"bad\.txt"):
-        read_landmarks(bad)
-    words = tmp_path / "w.txt"
-    words.write_text("a b c\n")
-    with pytest.raises(FileFormatError):
-        read_landmarks(words)
-    xml = tmp_path / "x.pp"
-    xml.write_text("<PickedPoints><point x='1'/></PickedPoints>")
-    with pytest.raises(FileFormatError, match="x/y/z"):
-        read_landmarks(xml)
-    other = tmp_path / "l.json"
-    other.write_text("[]")
-    with pytest.raises(FileFormatError, match="unsupported"):
-        read_landmarks(other)
-
-
-def test_landmark_rows():
-    np.testing.assert_array_equal(landmark_rows(68), np.arange(68))
-    np.testing.assert_array_equal(landmark_rows(51), np.arange(17, 68))
-    with pytest.raises(InvalidInputError):
-        landmark_rows(5)
 
 
 @pytest.mark.parametrize("n_rows", [68, 51])
@@ -113,49 +39,6 @@ def test_align_from_landmarks_ignores_a_mislabelled_point():
     scan_lm[30] += 80.0  # nose tip clicked far off
     est = align_from_landmarks(scan_lm, model, ids, weights=np.ones(68))
     np.testing.assert_allclose(est.apply(scan_lm[:30]), model[:30], atol=1e-6)
-
-
-def test_icp_similarity_recovers_pose_and_scale():
-    v, f = bumpy_half_head()
-    target = ClosestPoints(v, f)
-    truth = Similarity(1.1, Rotation.from_euler("xyz", [20, -30, 10], degrees=True).as_matrix(),
-                       [30.0, -20.0, 400.0])
-    # Source: the same surface in another frame; the target sees it through `truth`.
-    source = truth.inverse().apply(v)
-    normals = truth.inverse().apply_vectors(vertex_normals(v, f))
-    init = Similarity(1.0, Rotation.from_rotvec([0.1, -0.15, 0.1]).as_matrix() @ truth.rotation,
-                      truth.translation + np.array([8.0, -6.0, 5.0]))
-    # Exact data: the only error left is convergence. Point-to-plane converges in a few
-    # iterations to ~1e-3 mm; point-to-point creeps along the surface (linear convergence).
-    near = Similarity(1.05, Rotation.from_rotvec([0.03, -0.03, 0.0]).as_matrix() @ truth.rotation,
-                      truth.translation + np.array([2.0, -2.0, 1.0]))
-    for p2p, start, iterations, tol in ((True, init, 30, 0.01), (False, near, 400, 0.5)):
-        res = icp_similarity(source[::3], target, start, source_normals=normals[::3],
-                             point_to_plane=p2p, iterations=iterations, trim=0.9)
-        err = np.linalg.norm(res.transform.apply(source) - v, axis=1)
-        assert np.median(err) < tol, (p2p, np.median(err))
-        assert res.transform.scale == pytest.approx(1.1, rel=tol / 100)
-        assert res.rms < tol
-        assert 0.5 < res.inlier_fraction <= 0.9
-
-
-def test_icp_rejects_borders_and_bad_normals():
-    v, f = bumpy_half_head()
-    target = ClosestPoints(v, f)
-    # Source points beyond the target's border all land on it: they are rejected.
-    extra = np.c_[np.zeros(50), np.zeros(50), -np.linspace(100, 150, 50)]
-    source = np.vstack([v[::4], extra])
-    res = icp_similarity(source, target, Similarity.identity(), trim=1.0, iterations=3)
-    # Surface points that are themselves border vertices are rejected too.
-    interior = (~target.boundary_vertices[::4]).sum()
-    assert res.inlier_fraction == pytest.approx(interior / len(source), abs=1e-9)
-    assert res.rms < 1e-6
-    # Flipped source normals disagree with every match: nothing usable is left.
-    flipped = -vertex_normals(v, f)[::4]
-    with pytest.raises(FittingError):
-        icp_similarity(v[::4], target, Similarity.identity(), source_normals=flipped)
-    with pytest.raises(InvalidInputError):
-        icp_similarity(source, target, Similarity.identity(), trim=0.0)
 
 
 def test_align_automatically_any_orientation():

@@ -404,7 +404,7 @@ def attach_landmarks(result, landmarks) -> None:
         Per scan, in scan order: ``None``, a landmark file or an ``(L, 3)`` array in the
         scan's units (as :func:`facefit.personalize` takes them).
     """
-    from facefit.geometry.alignment import landmark_rows, read_landmarks
+    from facefit.geometry.landmarks import landmark_rows, read_landmarks
 
     if landmarks is None:
         return

@@ -35,12 +35,12 @@ from pathlib import Path
 import numpy as np
 
 from facefit.fitting.metrics import distance_summary, points_to_surface
-from facefit.fitting.outputs import write_personalization
 from facefit.fitting.personalize import personalize
 from facefit.geometry.alignment import align_from_landmarks
 from facefit.geometry.landmarks import read_landmarks
 from facefit.geometry.scan import load_scan
 from facefit.models import load_model
+from facefit.output.personalization import write_personalization
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()

@@ -333,9 +333,10 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     command's wall time.
     """
     from facefit._options import check_subdivision
-    from facefit.fitting.outputs import check_output_folder, write_personalization
     from facefit.fitting.personalize import PersonalizeOptions, personalize
     from facefit.models import load_model
+    from facefit.output.folders import check_output_folder
+    from facefit.output.personalization import write_personalization
 
     started = time.perf_counter() if started is None else started
     _choice("--units", units, SCAN_UNITS)
@@ -544,8 +545,8 @@ def track_command(
     """Track expression and pose per frame with a fixed identity (e.g. a personalised model)."""
     import numpy as np
 
-    from facefit.fitting.outputs import check_output_folder
     from facefit.fitting.tracking import TrackOptions, expand_frames, track
+    from facefit.output.folders import check_output_folder
     from facefit.output.tracking import write_tracking
 
     started = time.perf_counter()
@@ -613,9 +614,9 @@ def track_video_command(
     """
     import numpy as np
 
-    from facefit.fitting.outputs import check_output_folder
     from facefit.fitting.video import VideoOptions, track_video
     from facefit.models import load_model
+    from facefit.output.folders import check_output_folder
     from facefit.output.video import write_video_tracking
     from facefit.video.detector import import_mediapipe
     from facefit.video.source import import_av

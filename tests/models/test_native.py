@@ -184,7 +184,7 @@ def test_personalised_default_model_file_is_small_and_exact(tmp_path):
     """The default model personalised (17k vertices) in float32, as ``facefit personalize``
     writes it: 6.7 MB instead of 28 MB, and the model that comes back equals the one in
     memory to float32 rounding of the mean (< 1e-5 mm for a head within ±256 mm)."""
-    from facefit.fitting.outputs import save_native as written_by_personalize
+    from facefit.output.personalization import save_native as written_by_personalize
 
     assert written_by_personalize is save_native
     person = _personalised(facefit.load_model("default"))

@@ -760,7 +760,7 @@ def write_tracking_report(result, folder: str | PathLike,
     """
     import json
 
-    from facefit.fitting.outputs import unique_stems
+    from facefit.output.folders import unique_stems
     from facefit.output.viewer import write_plotly_js
 
     folder = Path(folder)

@@ -19,9 +19,9 @@ import numpy as np
 from facefit._atomic import atomic_path
 from facefit.animation.curves import ExpressionCurves, write_live_link
 from facefit.errors import InvalidInputError
-from facefit.fitting.outputs import check_output_folder
 from facefit.fitting.video import FITTED, LOST, VideoTrackingResult, head_angles
 from facefit.models.base import FaceModel
+from facefit.output.folders import check_output_folder
 from facefit.output.tracking import POSE_COLUMNS
 
 __all__ = ["video_report", "write_video_coefficients", "write_video_tracking"]

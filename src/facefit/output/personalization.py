@@ -11,7 +11,7 @@
 - ``report.html``: the same with an interactive 3D view of the fits over the scans, charts
   of the expression weights and the convergence, and error heat maps (generic vs
   personalised) per scan; ``plotly.min.js`` beside it draws the interactive parts
-  (see :mod:`facefit.fitting.report`).
+  (see :mod:`facefit.output.personalization_report`).
 
 The folder is assembled under a temporary name and renamed at the end, so a failure
 leaves no half-written output.
@@ -25,42 +25,16 @@ from os import PathLike
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from facefit._atomic import atomic_path
-from facefit._atomic import check_output_folder as _check_output_folder
-from facefit.fitting.personalize import PersonalizationResult, ScanFit
+from facefit.fitting.personalize import PersonalizationResult
 from facefit.fitting.report import write_personalization_report
 from facefit.models.native import save_native
+from facefit.output.folders import check_output_folder, unique_stems, write_mesh
+
+__all__ = ["report_dict", "write_personalization"]
 
 log = logging.getLogger(__name__)
-
-
-def check_output_folder(path: str | PathLike, *, marker: str,
-                        overwrite: bool = False) -> Path:
-    """Refuse, before any work, an output folder facefit may not write (see
-    :func:`facefit._atomic.check_output_folder`: not ``.``, ``/`` or ``$HOME``, not a
-    non-empty folder facefit did not create unless ``overwrite``, and writable).
-
-    ``marker`` is a file every facefit output folder of this kind has (``report.json``).
-    """
-    return _check_output_folder(path, marker=marker, overwrite=overwrite)
-
-
-def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Binary PLY (or any trimesh format by suffix) of ``(V, 3)`` vertices and ``(F, 3)`` faces."""
-    trimesh.Trimesh(vertices, faces, process=False).export(path)
-
-
-def unique_stems(fits: list[ScanFit]) -> list[str]:
-    """File stems per scan, suffixed ``_2``, ``_3``... where two scans share a name."""
-    seen: dict[str, int] = {}
-    stems = []
-    for fit in fits:
-        count = seen.get(fit.name, 0) + 1
-        seen[fit.name] = count
-        stems.append(fit.name if count == 1 else f"{fit.name}_{count}")
-    return stems
 
 
 def _top_expressions(names: list[str], weights: np.ndarray, count: int = 6) -> dict:

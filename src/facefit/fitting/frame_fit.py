@@ -17,10 +17,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial.transform import Rotation
 
 from facefit.fitting.bounded_qp import solve_bounded_quadratic
 from facefit.fitting.correspondences import annealed, candidate_mask, find_correspondences
+from facefit.fitting.joint import pose_increment
 from facefit.fitting.priors import (
     exclusive_pairs,
     exclusive_pins,
@@ -29,6 +29,7 @@ from facefit.fitting.priors import (
     expression_sparsity,
 )
 from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.mesh import face_cross_products
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
@@ -172,7 +173,7 @@ class FrameFitter:
         """Area-weighted unit normals ``(S, 3)`` of the data subset for expression ``psi``."""
         v = self.ring_base + self.ring_jacobian @ psi
         f = self.ring_faces
-        n = self.incidence @ np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        n = self.incidence @ face_cross_products(v, f)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
     def fit(self, index: ClosestPoints, scan: Scan, pose: Similarity, psi: np.ndarray,
@@ -234,9 +235,8 @@ class FrameFitter:
             step = solve_bounded_quadratic(hessian, gradient, lower,
                                            np.maximum(step_upper, lower))
             psi = step[q:]
-            spin = Rotation.from_rotvec(step[:3]).as_matrix()
-            grow = float(np.exp(step[6])) if s.fit_scale else 1.0
-            pose = Similarity(grow, spin, centre + step[3:6] - grow * spin @ centre).compose(pose)
+            # the increment acts in the frame's coordinates, about the matched points
+            pose = pose_increment(step[:q], centre).compose(pose)
         return FrameResult(pose, psi, median, accepted)
 
 

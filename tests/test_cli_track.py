@@ -7,49 +7,21 @@ import csv
 import numpy as np
 import pytest
 import trimesh
+from _synthetic import bumps, face_model
 from typer.testing import CliRunner
 
 from facefit.cli import app
-from facefit.geometry.scan import vertex_normals
+from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.subdivision import midpoint_subdivision
 from facefit.geometry.transforms import Similarity
-from facefit.models import LinearFaceModel
 
 runner = CliRunner()
 EXPRESSIONS = ["jawOpen", "browInnerUp", "mouthSmile_L"]
 
 
-def _bumps(unit: np.ndarray, centres, width: float) -> np.ndarray:
-    """(N, B) Gaussian bumps on the unit sphere around ``centres`` (B, 3)."""
-    c = np.asarray(centres, dtype=float)
-    c /= np.linalg.norm(c, axis=1, keepdims=True)
-    return np.exp(-np.sum((unit[:, None] - c[None]) ** 2, axis=2) / (2 * width**2))
-
-
-def small_face_model() -> LinearFaceModel:
-    """Front half of an ellipsoid with a nose, eye sockets and a chin, smooth bases (mm)."""
-    sphere = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
-    unit, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
-    faces = faces[(unit[faces, 2] > 0).all(1)]
-    used = np.unique(faces)
-    remap = np.full(len(unit), -1)
-    remap[used] = np.arange(len(used))
-    unit, faces = unit[used], remap[faces]
-    # features pin down every rotation, so the automatic alignment has one answer
-    relief = _bumps(unit, [[0, 0, 1], [0.35, 0.3, 1], [-0.35, 0.3, 1], [0, -0.65, 1]], 0.1) @ [
-        22.0, -8.0, -8.0, 6.0]
-    mean = unit * [70.0, 90.0, 60.0] + np.c_[np.zeros((len(unit), 2)), relief]
-    normals = vertex_normals(mean, faces)
-    rng = np.random.default_rng(0)
-    freq = rng.normal(size=(3, 3))
-    identity = 3.0 * normals[:, :, None] * np.cos(unit @ freq.T)[:, None, :]
-    expression = 6.0 * normals[:, :, None] * _bumps(
-        unit, [[0, -0.45, 1], [0, 0.5, 1], [0.45, -0.2, 1]], 0.18)[:, None, :]
-    return LinearFaceModel(mean, faces, identity, expression, expression_names=EXPRESSIONS,
-                           regions={"face": np.flatnonzero(unit[:, 2] > 0.25)},
-                           landmarks={"ibug68": rng.choice(np.flatnonzero(unit[:, 2] > 0.6),
-                                                           68, replace=False)},
-                           metadata={"name": "cli-track-toy"})
+def small_face_model():
+    """The synthetic face of the fitting tests, coarse (305 vertices), 3 identity modes."""
+    return face_model(3, 3, expression_names=EXPRESSIONS, name="cli-track-toy")
 
 
 @pytest.fixture(scope="module")
@@ -160,9 +132,9 @@ def test_strict_refuses_an_implausible_frame_and_writes_nothing(setup, tmp_path)
     # still fits, but implausibly far off
     model = small_face_model()
     unit = model.mean / np.linalg.norm(model.mean, axis=1, keepdims=True)
-    bumps = 3.0 * _bumps(unit, [[0.3, 0.1, 1], [-0.3, 0.3, 1], [0.1, -0.4, 1]], 0.1).sum(1)
+    relief = 3.0 * bumps(unit, [[0.3, 0.1, 1], [-0.3, 0.3, 1], [0.1, -0.4, 1]], 0.1).sum(1)
     other = model.with_mean(model.instance(np.random.default_rng(5).normal(size=3))
-                            + bumps[:, None] * vertex_normals(model.mean, model.faces))
+                            + relief[:, None] * vertex_normals(model.mean, model.faces))
     frame = tmp_path / "other_face.ply"
     trimesh.Trimesh(other.instance(), other.faces, process=False).export(frame)
     model.save(tmp_path / "toy.npz")

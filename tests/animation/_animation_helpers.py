@@ -1,4 +1,7 @@
-"""Helpers for the animation tests: small models, generated CSVs, reading glTF back."""
+"""Helpers for the animation tests: generated CSVs, reading glTF back.
+
+The sphere-head model they animate lives in ``tests/_synthetic.py`` (:func:`sphere_model`).
+"""
 
 from __future__ import annotations
 
@@ -7,35 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pygltflib
-import trimesh
 
-from facefit.animation.names import ICT_NAMES, LIVE_LINK_NAMES, LIVE_LINK_POSE_NAMES
-from facefit.models.linear import LinearFaceModel
-
-
-def sphere_model(names=ICT_NAMES, *, seed: int = 0, identity_scale: float = 1.0,
-                 subdivisions: int = 2) -> LinearFaceModel:
-    """A 90 mm sphere 'head' with random identity modes and one smooth bump per expression.
-
-    Each expression moves the vertices near its own centre by up to 4 mm, so every target
-    is distinct and nonzero; the identity is nonzero so that ``instance()`` differs from
-    the mean (a 'personalised' model).
-    """
-    rng = np.random.default_rng(seed)
-    sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=90.0)
-    v = np.asarray(sphere.vertices)
-    n = len(v)
-    centres = v[rng.choice(n, size=len(names), replace=False)]
-    dist = np.linalg.norm(v[:, None, :] - centres[None], axis=2)  # (N, n_ex)
-    falloff = np.exp(-((dist / 30.0) ** 2))
-    directions = rng.normal(size=(len(names), 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    expression_basis = 4.0 * falloff[:, None, :] * directions.T[None]
-    identity_basis = rng.normal(scale=2.0, size=(n, 3, 3))
-    return LinearFaceModel(v, sphere.faces, identity_basis, expression_basis,
-                           expression_names=list(names),
-                           identity=identity_scale * np.array([1.0, -0.5, 0.25]),
-                           metadata={"name": f"sphere{seed}"})
+from facefit.animation.names import LIVE_LINK_NAMES, LIVE_LINK_POSE_NAMES
 
 
 def live_link_csv(path: Path, weights: np.ndarray, *, start: str = "19:29:39:08",

@@ -9,7 +9,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from _animation_helpers import sphere_model
+from _synthetic import sphere_model
 
 from facefit.models.linear import LinearFaceModel
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from _animation_helpers import accessor, live_link_csv, load_gltf, sphere_model
+from _animation_helpers import accessor, live_link_csv, load_gltf
+from _synthetic import sphere_model
 
 from facefit.animation.curves import map_curves_to_model, read_curves
 from facefit.animation.gltf import write_gltf

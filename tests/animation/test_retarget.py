@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _animation_helpers import sphere_model
+from _synthetic import sphere_model
 
 from facefit.animation.names import ARKIT_NAMES, ICT_NAMES
 from facefit.animation.retarget import retarget

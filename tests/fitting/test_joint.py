@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from _fitting_helpers import bilinear_samples, face_model
+from _synthetic import bilinear_samples, face_model
 
 from facefit.fitting.energies import detail_operator
 from facefit.fitting.joint import (
@@ -20,7 +20,7 @@ from facefit.fitting.joint import (
     pose_increment,
 )
 from facefit.fitting.solver import CoefficientBounds, Jacobians
-from facefit.geometry.scan import vertex_normals
+from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.subdivision import repeated_midpoint_subdivision
 from facefit.geometry.transforms import Similarity
 from facefit.models.multilinear import hosvd_model

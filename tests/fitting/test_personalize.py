@@ -15,16 +15,8 @@ import logging
 import numpy as np
 import pytest
 import trimesh
-from _fitting_helpers import (
-    AXES_MM,
-    EXPRESSIONS,
-    POSES,
-    bilinear_samples,
-    face_model,
-    person_detail,
-    rotation_angle_deg,
-    subdivide,
-)
+from _fitting_helpers import EXPRESSIONS, POSES, rotation_angle_deg
+from _synthetic import AXES_MM, bilinear_samples, face_model, person_detail, subdivide
 
 import facefit
 from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError

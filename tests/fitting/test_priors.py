@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from _fitting_helpers import face_model
+from _synthetic import face_model
 
 from facefit.fitting.priors import (
     DEFAULT_FROZEN_EXPRESSIONS,

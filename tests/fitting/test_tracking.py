@@ -1,6 +1,6 @@
 """Tracking: expression and pose per frame with a fixed identity.
 
-Synthetic frames are made from the small face model of ``_fitting_helpers`` with known
+Synthetic frames are made from the small face model of ``tests/_synthetic.py`` with known
 expression weights and poses (meshes on a subdivided copy of the model mesh, so no vertex is
 shared with the model, and point clouds of the same vertices); one real-data test tracks a
 held-out bench scan with a personalised and an identity-only model.
@@ -14,7 +14,8 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from _fitting_helpers import face_model, person_detail, rotation_angle_deg, subdivide
+from _fitting_helpers import rotation_angle_deg
+from _synthetic import face_model, person_detail, subdivide
 
 from facefit.errors import FacefitError, InvalidInputError
 from facefit.fitting.metrics import points_to_surface

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from _synthetic import sphere_model
 from typer.testing import CliRunner
 
 from facefit.animation.names import ARKIT_NAMES
@@ -103,17 +104,9 @@ def assert_unchanged(folder: Path, before: dict[str, str], *, allowed: tuple[str
 
 # ----------------------------------------------------------------------- inputs
 def tiny_model(names=EXPRESSIONS, *, seed: int = 0, **overrides) -> LinearFaceModel:
-    """A 90 mm sphere 'head' (162 vertices) with 3 identity modes and smooth expressions."""
-    rng = np.random.default_rng(seed)
-    sphere = trimesh.creation.icosphere(subdivisions=2, radius=90.0)
-    v = np.asarray(sphere.vertices)
-    centres = v[rng.choice(len(v), size=len(names), replace=False)]
-    falloff = np.exp(-((np.linalg.norm(v[:, None] - centres[None], axis=2) / 30.0) ** 2))
-    directions = rng.normal(size=(len(names), 3))
-    args = dict(expression_names=list(names), metadata={"name": f"tiny{seed}"})
-    args.update(overrides)
-    return LinearFaceModel(v, sphere.faces, rng.normal(scale=2.0, size=(len(v), 3, 3)),
-                           4.0 * falloff[:, None, :] * directions.T[None], **args)
+    """The sphere 'head' of ``tests/_synthetic.py`` (162 vertices, 3 identity modes, one
+    smooth bump per expression), generic (zero identity); ``overrides`` go to the model."""
+    return sphere_model(names, seed=seed, identity_scale=0.0, name=f"tiny{seed}", **overrides)
 
 
 def curves_csv(path: Path, weights: np.ndarray, names=EXPRESSIONS) -> Path:

@@ -2,7 +2,8 @@
 
 Only module-level imports count (an import inside a function runs later, when both modules
 exist); a cycle among them makes import order matter and is where layers leak. The model
-layer is held to more: no cycle even counting the imports inside functions.
+layer is held to more: no cycle even counting the imports inside functions. And no module
+grows past :data:`MAX_LINES` without a stated reason (:data:`LONG_MODULES`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,20 @@ from pathlib import Path
 import facefit
 
 PACKAGE = Path(facefit.__file__).parent
+
+#: Longest module (lines) before it has to say why it is one module.
+MAX_LINES = 500
+#: Modules allowed past MAX_LINES, each with its reason (path relative to src/facefit).
+#: An entry goes when its module is split or shrinks below the limit; the test below
+#: fails on entries that no longer need to be here.
+LONG_MODULES: dict[str, str] = {
+    "cli.py": "being split (issue 11): one module per subcommand in facefit/cli/",
+    "fitting/video.py": "being split (issue 11): camera and landmark fit moved out, the "
+                        "video pipeline stays",
+    "animation/curves.py": "not yet reviewed (issue 11 did not cover animation/): one "
+                           "concept, expression curves in their two CSV layouts, read and "
+                           "written in one place",
+}
 
 
 def package_modules() -> dict[str, Path]:
@@ -100,3 +115,26 @@ def test_no_import_cycle_in_the_model_layer_even_inside_functions():
               for name, deps in graph.items() if name.startswith("facefit.models")}
     assert "facefit.models.native" in models["facefit.models.base"]
     assert find_cycle(models) is None, find_cycle(models)
+
+
+def module_lines() -> dict[str, int]:
+    """``{path relative to the package: number of lines}`` of every module."""
+    return {path.relative_to(PACKAGE).as_posix(): len(path.read_text(encoding="utf-8")
+                                                      .splitlines())
+            for path in PACKAGE.rglob("*.py")}
+
+
+def test_no_module_is_over_the_line_limit_without_a_reason():
+    lines = module_lines()
+    assert "models/base.py" in lines and len(lines) > 40
+    unexplained = {name: n for name, n in sorted(lines.items())
+                   if n > MAX_LINES and not LONG_MODULES.get(name, "").strip()}
+    assert not unexplained, (f"modules over {MAX_LINES} lines (split them, or add them to "
+                             f"LONG_MODULES with the reason): {unexplained}")
+
+
+def test_every_long_module_entry_is_still_needed():
+    lines = module_lines()
+    stale = {name: lines.get(name) for name in LONG_MODULES
+             if lines.get(name, 0) <= MAX_LINES}
+    assert not stale, f"LONG_MODULES entries of modules not over {MAX_LINES} lines: {stale}"

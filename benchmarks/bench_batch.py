@@ -35,9 +35,9 @@ from pathlib import Path
 
 from facefit.batch import Person, peak_rss_mb, personalize_many
 from facefit.fitting.personalize import personalize
-from facefit.fitting.report import attach_landmarks
 from facefit.models import load_model
 from facefit.output.personalization import write_personalization
+from facefit.output.personalization_report import attach_landmarks
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()

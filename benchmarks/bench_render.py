@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from facefit.fitting.report import error_heatmap
+from facefit.output.html import error_heatmap
 from facefit.render import render_mesh
 
 

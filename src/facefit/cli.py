@@ -348,7 +348,7 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     check_subdivision(model, opts.subdivide)  # memory estimate before the fit
     console.print(f"model [bold]{escape(model.name)}[/]: {model.n_vertices:,} vertices, "
                   f"{model.n_identity} identity / {model.n_expression} expression components")
-    from facefit.fitting.report import attach_landmarks
+    from facefit.output.personalization_report import attach_landmarks
 
     marks = _landmark_list(landmarks, len(scans))
     with _Progress() as progress:

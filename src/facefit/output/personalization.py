@@ -28,9 +28,9 @@ import numpy as np
 
 from facefit._atomic import atomic_path
 from facefit.fitting.personalize import PersonalizationResult
-from facefit.fitting.report import write_personalization_report
 from facefit.models.native import save_native
 from facefit.output.folders import check_output_folder, unique_stems, write_mesh
+from facefit.output.personalization_report import write_personalization_report
 
 __all__ = ["report_dict", "write_personalization"]
 

@@ -15,9 +15,9 @@ from pathlib import Path
 
 from facefit._atomic import atomic_path
 from facefit.animation.curves import FACEFIT_POSE_NAMES
-from facefit.fitting.report import write_tracking_report
 from facefit.fitting.tracking import TrackingResult
 from facefit.output.folders import check_output_folder, unique_stems, write_mesh
+from facefit.output.tracking_report import write_tracking_report
 
 __all__ = ["POSE_COLUMNS", "write_coefficients_csv", "write_tracking"]
 

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from facefit.fitting.report import (
+from facefit.fitting.tracking import FrameFit, TrackingResult, TrackOptions
+from facefit.geometry.scan import Scan
+from facefit.geometry.transforms import Similarity
+from facefit.output.tracking_report import (
     VIEW_FRAMES,
     tracking_report_dict,
     write_tracking_report,
 )
-from facefit.fitting.tracking import FrameFit, TrackingResult, TrackOptions
-from facefit.geometry.scan import Scan
-from facefit.geometry.transforms import Similarity
 from facefit.output.viewer import (
     PLOTLY_JS,
     ViewerItem,
@@ -143,8 +143,8 @@ def test_tracking_report_html(tmp_path):
 def test_attach_landmarks_in_mm_and_ibug_order(tmp_path):
     from types import SimpleNamespace
 
-    from facefit.fitting.report import attach_landmarks
     from facefit.geometry.landmarks import INNER51_ROWS
+    from facefit.output.personalization_report import attach_landmarks
 
     rng = np.random.default_rng(3)
     inner = rng.uniform(-0.05, 0.05, size=(51, 3))  # a 51-point file, in metres

@@ -14,7 +14,7 @@ import trimesh
 from PIL import Image
 
 from facefit.errors import InvalidInputError
-from facefit.fitting.report import (
+from facefit.output.html import (
     ReportImage,
     ReportSection,
     error_heatmap,

@@ -57,7 +57,8 @@ from facefit.fitting.metrics import distance_summary, points_to_surface
 from facefit.fitting.personalize import personalize
 from facefit.fitting.tracking import track
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.scan import Scan, cloud_boundary_mask, estimate_point_normals, load_scan
+from facefit.geometry.pointcloud import cloud_boundary_mask, estimate_point_normals
+from facefit.geometry.scan import Scan, load_scan
 from facefit.geometry.transforms import Similarity
 from facefit.models import load_model
 

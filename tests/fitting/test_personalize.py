@@ -22,7 +22,8 @@ import facefit
 from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
 from facefit.fitting.metrics import distance_summary, points_to_surface
 from facefit.fitting.personalize import personalize
-from facefit.geometry.scan import Scan, vertex_normals
+from facefit.geometry.mesh import vertex_normals
+from facefit.geometry.scan import Scan
 from facefit.models import load_model
 from facefit.models.multilinear import hosvd_model
 

@@ -24,3 +24,13 @@ def bumpy_half_head(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     remap = np.full(len(v), -1)
     remap[used] = np.arange(len(used))
     return v[used], remap[sphere.faces[keep]]
+
+
+def sampled_cap(n: int = 3000, seed: int = 6) -> np.ndarray:
+    """Points on a bumpy spherical cap (mm): a face-like open surface with a rim."""
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=(n, 3))
+    direction[:, 2] = np.abs(direction[:, 2]) + 0.8
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    radius = 90.0 + 3.0 * np.sin(4 * direction[:, 0]) * np.cos(3 * direction[:, 1])
+    return direction * radius[:, None]

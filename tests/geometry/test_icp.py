@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from facefit.errors import FittingError, InvalidInputError
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.icp import icp_similarity
-from facefit.geometry.scan import vertex_normals
+from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.transforms import Similarity
 
 

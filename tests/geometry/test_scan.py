@@ -7,15 +7,11 @@ import logging
 import numpy as np
 import pytest
 import trimesh
+from _geometry_helpers import sampled_cap
 
 from facefit.errors import FileFormatError, InvalidInputError
-from facefit.geometry.scan import (
-    Scan,
-    boundary_vertex_mask,
-    estimate_point_normals,
-    infer_units,
-    load_scan,
-)
+from facefit.geometry.pointcloud import estimate_point_normals
+from facefit.geometry.scan import Scan, infer_units, load_scan
 
 
 def head_mesh(radius_mm: float = 90.0) -> trimesh.Trimesh:
@@ -175,36 +171,6 @@ def test_nan_and_out_of_range_rejected(tmp_path):
         Scan.from_arrays(np.zeros((20, 3)))
 
 
-def test_boundary_mask_and_normals_helpers():
-    # Two triangles forming a square: all four vertices are on the border.
-    faces = np.array([[0, 1, 2], [0, 2, 3]])
-    assert boundary_vertex_mask(faces, 5).tolist() == [True, True, True, True, False]
-    rng = np.random.default_rng(0)
-    plane = np.c_[rng.uniform(0, 100, (400, 2)), np.zeros(400)]
-    normals = estimate_point_normals(plane, viewpoint=np.array([50.0, 50.0, -100.0]))
-    np.testing.assert_allclose(normals, np.tile([0, 0, -1.0], (400, 1)), atol=1e-9)
-
-
-def test_smallest_eigenvectors_match_eigh_including_degenerate_cases():
-    from facefit.geometry.scan import smallest_eigenvectors
-
-    rng = np.random.default_rng(3)
-    points = rng.normal(size=(500, 12, 3)) * np.array([4.0, 2.0, 0.05])
-    points -= points.mean(axis=1, keepdims=True)
-    covariances = np.einsum("nki,nkj->nij", points, points)
-    degenerate = np.stack([np.eye(3), np.diag([2.0, 2.0, 0.0]), np.zeros((3, 3))])
-    matrices = np.concatenate([covariances, degenerate])
-    vectors = smallest_eigenvectors(matrices)
-    values, reference = np.linalg.eigh(matrices)
-    # unit length, and an eigenvector of the smallest eigenvalue: A v = λ_min v to rounding
-    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-12)
-    residual = np.einsum("nij,nj->ni", matrices, vectors) - values[:, :1] * vectors
-    assert np.abs(residual).max() < 1e-9 * np.abs(matrices).max()
-    # where the smallest eigenvalue is simple, it is the same axis as eigh's (up to sign)
-    cosine = np.abs(np.einsum("ij,ij->i", vectors[:500], reference[:500, :, 0]))
-    np.testing.assert_allclose(cosine, 1.0, atol=1e-9)
-
-
 def test_point_cloud_normals_in_the_file_are_kept(tmp_path):
     from facefit.geometry.scan import load_scan
 
@@ -240,45 +206,10 @@ def test_binary_ply_cloud_normals_are_kept(tmp_path):
     np.testing.assert_allclose(scan.normals, normals, atol=1e-6)  # float32 in the file
 
 
-def _sampled_cap(n: int = 3000, seed: int = 6) -> np.ndarray:
-    """Points on a bumpy spherical cap (mm): a face-like open surface with a rim."""
-    rng = np.random.default_rng(seed)
-    direction = rng.normal(size=(n, 3))
-    direction[:, 2] = np.abs(direction[:, 2]) + 0.8
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    radius = 90.0 + 3.0 * np.sin(4 * direction[:, 0]) * np.cos(3 * direction[:, 1])
-    return direction * radius[:, None]
-
-
-def test_cloud_normals_and_rims_on_demand_equal_the_whole_cloud_ones():
-    from scipy.spatial import cKDTree
-
-    from facefit.geometry.scan import CloudNeighbourhoods, cloud_boundary_mask
-
-    points = _sampled_cap()
-    neighbours = cKDTree(points).query(points, k=16)
-    normals = estimate_point_normals(points, neighbours=neighbours)
-    rim = cloud_boundary_mask(points, normals, neighbours=neighbours)
-    assert 0 < rim.sum() < 0.3 * len(points)
-    cloud = CloudNeighbourhoods(points)
-    ids = np.random.default_rng(0).choice(len(points), 500)
-    # per point, in any order and batch: exactly the whole-cloud values
-    np.testing.assert_array_equal(cloud.normals_at(ids), normals[ids])
-    np.testing.assert_array_equal(cloud.rim_at(ids), rim[ids])
-    assert np.count_nonzero(cloud._known) == len(np.unique(ids))
-    np.testing.assert_array_equal(cloud.normals, normals)
-    np.testing.assert_array_equal(cloud.rim, rim)
-    # normals that came with the cloud are kept (normalised); the rims use them
-    given = CloudNeighbourhoods(points, normals=3.0 * normals)
-    np.testing.assert_allclose(given.normals_at(ids), normals[ids], rtol=0, atol=1e-15)
-    np.testing.assert_array_equal(
-        given.rim, cloud_boundary_mask(points, given.given_normals, neighbours=neighbours))
-
-
 def test_a_cloud_scan_computes_normals_on_first_use_and_pickles():
     import pickle
 
-    points = _sampled_cap()
+    points = sampled_cap()
     scan = Scan.from_arrays(points)
     cloud = scan.own_neighbourhoods()
     assert cloud is not None and not cloud._known.any()

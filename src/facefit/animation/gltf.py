@@ -49,6 +49,7 @@ import pygltflib as gl
 from facefit._atomic import atomic_path, check_output_file
 from facefit.animation.curves import check_times, check_weights
 from facefit.errors import InvalidInputError
+from facefit.geometry.mesh import face_cross_products
 from facefit.models.base import FaceModel
 
 log = logging.getLogger(__name__)
@@ -102,8 +103,7 @@ class GltfResult:
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals ``(N, 3)``; ``+Z`` where a vertex has no area."""
     v = np.asarray(vertices, dtype=np.float64)
-    tri = v[faces]
-    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    face_normals = face_cross_products(v, faces)
     normals = np.zeros_like(v)
     for corner in range(3):
         np.add.at(normals, faces[:, corner], face_normals)

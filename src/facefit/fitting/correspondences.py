@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from facefit.geometry.closest import ClosestPoints, paper_distance
-from facefit.geometry.scan import triangle_areas
+from facefit.geometry.mesh import triangle_areas
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 

@@ -47,7 +47,8 @@ from facefit.fitting.priors import (
 )
 from facefit.fitting.solver import CoefficientBounds, Jacobians
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.scan import Scan, vertex_normals
+from facefit.geometry.mesh import vertex_normals
+from facefit.geometry.scan import Scan
 from facefit.geometry.subdivision import repeated_midpoint_subdivision
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel

@@ -49,7 +49,8 @@ from facefit.fitting.metrics import (
 )
 from facefit.fitting.passes import PassFitter, ProgressCallback, ScanState
 from facefit.fitting.priors import DEFAULT_FROZEN_EXPRESSIONS
-from facefit.geometry.scan import Scan, vertex_normals
+from facefit.geometry.mesh import vertex_normals
+from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 

@@ -24,11 +24,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidInputError
+from facefit.geometry._arrays import as_points
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.icp import IcpResult, icp_similarity
 from facefit.geometry.landmarks import IBUG_STABILITY_WEIGHTS, landmark_rows
+from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.pose_search import refine_with_shape, search_hypotheses
-from facefit.geometry.scan import Scan, vertex_normals
+from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity, umeyama
 
 __all__ = [
@@ -88,9 +90,7 @@ def align_from_landmarks(
     Similarity
         Scan → model.
     """
-    lm = np.asarray(scan_landmarks, dtype=np.float64)
-    if lm.ndim != 2 or lm.shape[1] != 3:
-        raise InvalidInputError(f"scan_landmarks must be (L, 3), got {lm.shape}")
+    lm = as_points(scan_landmarks, "scan_landmarks", rows="L")
     ids = np.asarray(model_landmark_ids, dtype=np.int64).reshape(-1)
     if ids.shape != (68,):
         raise InvalidInputError(f"model_landmark_ids must have 68 entries, got {ids.shape}")
@@ -308,10 +308,8 @@ def align_automatically(
     -------
     AlignmentResult
     """
-    mv = np.asarray(model_vertices, dtype=np.float64)
+    mv = as_points(model_vertices, "model_vertices")
     mf = np.asarray(model_faces, dtype=np.int64)
-    if mv.ndim != 2 or mv.shape[1] != 3:
-        raise InvalidInputError(f"model_vertices must be (N, 3), got {mv.shape}")
     w = np.ones(len(mv)) if model_weights is None else np.asarray(model_weights, np.float64)
     if w.shape != (len(mv),) or np.any(w < 0) or not np.any(w > 0):
         raise InvalidInputError("model_weights must be (N,), non-negative, not all zero")

@@ -16,11 +16,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facefit.errors import InvalidInputError
-from facefit.geometry.scan import (
-    CloudNeighbourhoods,
-    edge_use_counts,
-    estimate_point_normals,
-)
+from facefit.geometry._arrays import as_faces, as_points
+from facefit.geometry.mesh import face_border_edges, face_normals
+from facefit.geometry.pointcloud import CloudNeighbourhoods, estimate_point_normals
 
 __all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
 
@@ -100,15 +98,9 @@ class ClosestPoints:
         boundary_vertices: np.ndarray | None = None,
         neighbourhoods: CloudNeighbourhoods | None = None,
     ) -> None:
-        v = np.ascontiguousarray(vertices, dtype=np.float64)
-        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-            raise InvalidInputError(f"vertices must be (V, 3) with V > 0, got {v.shape}")
-        if not np.all(np.isfinite(v)):
-            raise InvalidInputError("vertices contain NaN or inf")
+        v = as_points(vertices, "vertices", rows="V", min_rows=1, finite=True, contiguous=True)
         f = np.zeros((0, 3), np.int64) if faces is None else np.asarray(faces)
-        f = np.ascontiguousarray(f, dtype=np.int64).reshape(-1, 3)
-        if len(f) and (f.min() < 0 or f.max() >= len(v)):
-            raise InvalidInputError("face indices out of range")
+        f = as_faces(f.reshape(-1, 3), len(v))
         self.vertices = v
         self.faces = f
         self._cloud = None
@@ -124,7 +116,7 @@ class ClosestPoints:
         if len(f):
             self._index_triangles()
             self.normals = None
-            self._border_edge = _face_border_edges(f)
+            self._border_edge = face_border_edges(f)
             if boundary_vertices is None:  # the ends of those edges (one edge count for both)
                 boundary_vertices = np.zeros(len(v), dtype=bool)
                 boundary_vertices[f[:, [[1, 2], [2, 0], [0, 1]]][self._border_edge]] = True
@@ -183,11 +175,7 @@ class ClosestPoints:
         v, f = self.vertices, self.faces
         self._tree = igl.AABB()
         self._tree.init(v, f)
-        cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        norm = np.linalg.norm(cross, axis=1)
-        self.face_normals = np.zeros_like(cross)
-        ok = norm > 0
-        self.face_normals[ok] = cross[ok] / norm[ok, None]
+        self.face_normals = face_normals(v, f)
 
     def moved(self, vertices: np.ndarray) -> ClosestPoints:
         """The same triangle mesh with its vertices at new positions ``(V, 3)`` (mm).
@@ -397,18 +385,7 @@ def _workers(n: int) -> int:
 
 
 def _as_queries(points: np.ndarray) -> np.ndarray:
-    q = np.ascontiguousarray(points, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 3:
-        raise InvalidInputError(f"query points must be (Q, 3), got {q.shape}")
-    if not np.all(np.isfinite(q)):
-        raise InvalidInputError("query points contain NaN or inf")
-    return q
-
-
-def _face_border_edges(faces: np.ndarray) -> np.ndarray:
-    """(F, 3) bool: the edge opposite corner k of face f is used by no other triangle."""
-    e = np.sort(faces[:, [[1, 2], [2, 0], [0, 1]]].reshape(-1, 2), axis=1)
-    return (edge_use_counts(e) == 1).reshape(-1, 3)
+    return as_points(points, "query points", rows="Q", finite=True, contiguous=True)
 
 
 def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from facefit.errors import FittingError, InvalidInputError
+from facefit.geometry._arrays import as_points
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.transforms import Similarity, umeyama
 
@@ -104,9 +105,7 @@ def icp_similarity(
     -------
     IcpResult
     """
-    src = np.asarray(source_points, dtype=np.float64)
-    if src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise InvalidInputError(f"source_points must be (P, 3) with P >= 3, got {src.shape}")
+    src = as_points(source_points, "source_points", rows="P", min_rows=3)
     if not 0 < trim <= 1:
         raise InvalidInputError(f"trim must be in (0, 1], got {trim}")
     w_all = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)

@@ -23,7 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from facefit.errors import InvalidInputError
-from facefit.geometry.scan import triangle_areas
+from facefit.geometry._arrays import as_faces, as_points
+from facefit.geometry.mesh import triangle_areas
 
 __all__ = ["detail", "laplacian", "mass_matrix"]
 
@@ -31,17 +32,8 @@ log = logging.getLogger(__name__)
 
 
 def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.ascontiguousarray(vertices, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise InvalidInputError(f"vertices must be (N, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise InvalidInputError(f"faces must be (F, 3), got {f.shape}")
-    if len(f) and (f.min() < 0 or f.max() >= len(v)):
-        raise InvalidInputError("face indices out of range")
-    if not np.all(np.isfinite(v)):
-        raise InvalidInputError("vertices contain NaN or inf")
-    return v, f
+    v = as_points(vertices, "vertices", finite=True, contiguous=True)
+    return v, as_faces(faces, len(v))
 
 
 def _cotangents(v: np.ndarray, f: np.ndarray) -> np.ndarray:

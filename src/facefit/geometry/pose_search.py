@@ -14,11 +14,11 @@ from scipy.spatial.transform import Rotation
 
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.icp import IcpResult
+from facefit.geometry.pointcloud import principal_axes
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 
-__all__ = ["DistanceField", "principal_axes", "refine_with_shape", "rotation_grid",
-           "search_hypotheses"]
+__all__ = ["DistanceField", "refine_with_shape", "rotation_grid", "search_hypotheses"]
 
 
 def refine_with_shape(
@@ -84,18 +84,6 @@ def refine_with_shape(
         if np.linalg.norm(step[:3]) < 5e-6 and np.linalg.norm(step[3:6]) < 5e-4:
             break
     return IcpResult(transform, rms, inlier_fraction, it), coeff
-
-
-def principal_axes(points: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """(3, 3) columns = principal axes, largest variance first, right-handed."""
-    w = np.ones(len(points)) if weights is None else weights
-    c = np.average(points, axis=0, weights=w)
-    cov = ((points - c) * w[:, None]).T @ (points - c) / w.sum()
-    _, vecs = np.linalg.eigh(cov)
-    axes = vecs[:, ::-1]
-    if np.linalg.det(axes) < 0:
-        axes[:, 2] *= -1
-    return axes
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

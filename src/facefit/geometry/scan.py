@@ -1,17 +1,18 @@
-"""Loading and validating 3D scans (meshes and point clouds) in millimetres.
+"""Scans (meshes and point clouds) in millimetres: loading, validation, cleaning, units.
 
-Parsing is delegated to trimesh (``process=False`` so vertex order is kept) except for
-``.xyz`` point clouds, which are plain text. Everything is then validated and cleaned with
-vectorised numpy/scipy code: non-finite coordinates and bad indices are errors; degenerate and
-duplicate triangles and small disconnected pieces are dropped (and logged with counts); the
-unit is inferred or checked against the size of a human head.
+Files are parsed by :mod:`facefit.geometry.scan_readers` (trimesh, ``process=False`` so
+vertex order is kept, except for ``.xyz``-style point clouds, which are plain text).
+Everything is then validated and cleaned with vectorised numpy/scipy code: non-finite
+coordinates and bad indices are errors; degenerate and duplicate triangles and small
+disconnected pieces are dropped (and logged with counts); the unit is inferred or checked
+against the size of a human head. Mesh primitives (normals, areas, borders) are in
+:mod:`facefit.geometry.mesh`, point-cloud normals and rims in
+:mod:`facefit.geometry.pointcloud`.
 """
 
 from __future__ import annotations
 
-import io
 import logging
-import threading
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -19,19 +20,25 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from facefit.errors import FileFormatError, InvalidInputError
+from facefit.geometry.mesh import (
+    boundary_vertex_mask,
+    face_cross_products,
+    triangle_areas,
+    vertex_normals,
+)
+from facefit.geometry.pointcloud import CloudNeighbourhoods
+from facefit.geometry.scan_readers import MAX_VERTICES, read_with_trimesh, read_xyz
 
 __all__ = [
+    "CLOUD_SUFFIXES",
+    "MESH_SUFFIXES",
+    "SCAN_SUFFIXES",
     "UNIT_TO_MM",
-    "CloudNeighbourhoods",
     "Scan",
-    "boundary_vertex_mask",
-    "estimate_point_normals",
     "infer_units",
     "load_scan",
-    "vertex_normals",
 ]
 
 log = logging.getLogger(__name__)
@@ -42,7 +49,6 @@ UNIT_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 PLAUSIBLE_EXTENT_MM = (60.0, 1200.0)
 #: Typical largest side of a head scan (mm); "auto" picks the unit closest to it (log scale).
 TYPICAL_EXTENT_MM = 220.0
-MAX_VERTICES = 50_000_000
 #: Largest |coordinate| in file units: 10 km in mm, far beyond any scan of a person.
 MAX_ABS_COORDINATE = 1e7
 #: A connected piece is kept when it has at least this fraction of the largest piece's area.
@@ -216,9 +222,9 @@ def load_scan(path: str | PathLike, *, units: str = "auto") -> Scan:
         raise FileFormatError(p, "file is empty")
     suffix = p.suffix.lower()
     if suffix in CLOUD_SUFFIXES:
-        (vertices, normals), faces = _read_xyz(p), None
+        (vertices, normals), faces = read_xyz(p), None
     elif suffix in MESH_SUFFIXES:
-        vertices, faces, normals = _read_with_trimesh(p, suffix)
+        vertices, faces, normals = read_with_trimesh(p, suffix)
     else:
         raise FileFormatError(
             p, f"unsupported extension {suffix!r}; expected one of "
@@ -236,162 +242,10 @@ def _check_units_arg(units: str) -> None:
         raise InvalidInputError(f"units must be 'auto', 'mm', 'cm' or 'm', got {units!r}")
 
 
-def _read_xyz(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    try:
-        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
-    except ValueError as exc:
-        raise FileFormatError(path, f"expected rows of numbers 'x y z [...]': {exc}") from exc
-    if data.size == 0:
-        raise FileFormatError(path, "no points found")
-    if data.shape[1] < 3:
-        raise FileFormatError(path, f"expected at least 3 columns (x y z), found {data.shape[1]}")
-    # x y z nx ny nz: the scanner's normals are kept; other layouts (colours) are ignored
-    normals = data[:, 3:6] if data.shape[1] == 6 else None
-    return data[:, :3], normals
-
-
-def _read_with_trimesh(path: Path, suffix: str
-                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """``(vertices, faces or None, point normals or None)``; normals only for PLY clouds."""
-    import trimesh
-
-    source = _checked_source(path, suffix)
-    try:
-        if source is None:
-            loaded = trimesh.load(path, process=False, force=None)
-        else:
-            loaded = trimesh.load(source, file_type=suffix[1:], process=False, force=None)
-    except FileFormatError:
-        raise
-    except Exception as exc:  # trimesh raises many unrelated types on corrupt input
-        raise FileFormatError(path, f"could not parse as {suffix[1:].upper()}: {exc}") from exc
-    if isinstance(loaded, trimesh.Scene):
-        geoms = [g for g in loaded.dump() if hasattr(g, "vertices")] if loaded.geometry else []
-        meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
-        if meshes:
-            loaded = trimesh.util.concatenate(meshes)
-        elif geoms:
-            loaded = geoms[0]
-        else:
-            raise FileFormatError(path, "expected a mesh or point cloud, found an empty scene")
-    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
-    faces = None
-    if isinstance(loaded, trimesh.Trimesh):
-        faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
-    if vertices.ndim != 2 or vertices.shape[0] == 0:
-        raise FileFormatError(path, "expected vertices, found none")
-    if suffix == ".stl" and faces is not None and len(faces):
-        # STL stores each triangle with its own three corners; weld them into a mesh.
-        vertices, faces = _merge_duplicate_vertices(vertices, faces)
-    normals = None
-    if faces is None:
-        raw = getattr(loaded, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
-        # ASCII PLY: a dict of columns; binary PLY: a structured array
-        names = raw.keys() if isinstance(raw, dict) else getattr(
-            getattr(raw, "dtype", None), "names", None) or ()
-        if all(k in names for k in ("nx", "ny", "nz")):
-            normals = np.column_stack([np.asarray(raw[k], np.float64).ravel()
-                                       for k in ("nx", "ny", "nz")])
-    return vertices, faces, normals
-
-
 #: PLY property types and their sizes in bytes.
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
               "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
               "float": 4, "float32": 4, "double": 8, "float64": 8}
-_NON_ASCII = bytes(range(128)) + b"?" * 128
-
-
-def _checked_source(path: Path, suffix: str) -> io.BytesIO | None:
-    """Check what trimesh would trust, before it allocates: a PLY header's element counts
-    against the file size. Returns the bytes to parse instead of ``path`` when the file
-    is text with non-UTF-8 bytes (a cp1252 comment, say), which trimesh would hand to the
-    optional ``charset_normalizer``: such bytes can only be in comments and names, so
-    they become ``?``."""
-    if suffix == ".ply":
-        return _checked_ply(path)
-    if suffix not in (".obj", ".off", ".stl"):
-        return None
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FileFormatError(path, f"cannot be read ({exc.strerror or exc})") from None
-    if suffix == ".stl" and len(data) >= 84 and \
-            len(data) == 84 + 50 * int.from_bytes(data[80:84], "little"):
-        return None  # binary STL: its 80-byte header is never decoded
-    try:
-        data.decode("utf-8")
-    except UnicodeDecodeError:
-        log.debug("%s: not UTF-8; reading its non-ASCII bytes as '?'", path)
-        return io.BytesIO(data.translate(_NON_ASCII))
-    return None
-
-
-def _checked_ply(path: Path) -> io.BytesIO | None:
-    size = path.stat().st_size
-    with path.open("rb") as f:
-        head = f.read(65536)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
-        return None  # trimesh reports what is wrong
-    stop = head.find(b"\n", end)
-    header_len = len(head) if stop < 0 else stop + 1
-    lines = head[:header_len].translate(_NON_ASCII).decode("ascii").splitlines()
-    binary = any(ln.split()[:2] in (["format", "binary_little_endian"],
-                                    ["format", "binary_big_endian"]) for ln in lines)
-    body = size - header_len
-    need = 0
-    counts = {}
-    element = None
-    for line in lines:
-        words = line.split()
-        if words[:1] == ["element"] and len(words) >= 3:
-            try:
-                count = int(words[2])
-            except ValueError:
-                raise FileFormatError(path, f"PLY header: element {words[1]!r} has count "
-                                            f"{words[2]!r}, not an integer") from None
-            if count < 0:
-                raise FileFormatError(path, f"PLY header: element {words[1]!r} has a "
-                                            f"negative count {count}")
-            element = words[1]
-            counts[element] = [count, 0]
-        elif words[:1] == ["property"] and element is not None and len(words) >= 3:
-            # smallest size of one property: its bytes (a list: its count's), or one
-            # digit and a separator in ASCII
-            kind = words[2] if words[1] == "list" else words[1]
-            counts[element][1] += _PLY_SIZES.get(kind, 1) if binary else 2
-    for name, (count, item) in counts.items():
-        if name == "vertex" and count > MAX_VERTICES:
-            raise FileFormatError(path, f"PLY header claims {count:,} vertices; expected at "
-                                        f"most {MAX_VERTICES:,}")
-        need += count * max(item, 1)
-    if need > body:
-        claims = ", ".join(f"{count:,} {name}" for name, (count, _) in counts.items())
-        raise FileFormatError(path, f"could not parse as PLY: the header claims {claims}, "
-                                    f"needing at least "
-                                    f"{need:,} bytes of data, but the file holds {body:,} "
-                                    "(truncated or damaged)")
-    if head[:header_len].isascii():
-        return None
-    log.debug("%s: non-ASCII bytes in the PLY header read as '?'", path)
-    data = path.read_bytes()
-    return io.BytesIO(data[:header_len].translate(_NON_ASCII) + data[header_len:])
-
-
-def _merge_duplicate_vertices(
-    vertices: np.ndarray, faces: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    finite = np.all(np.isfinite(vertices), axis=1)
-    if not finite.all():
-        return vertices, faces  # reported as an error later, with the original indices
-    unique, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
-    order = np.argsort(first)  # keep first-occurrence order
-    remap = np.empty(len(order), dtype=np.int64)
-    remap[order] = np.arange(len(order))
-    return unique[order], remap[inverse.reshape(-1)][faces]
-
-
 def infer_units(extent: float) -> str:
     """Pick the unit in which ``extent`` (the largest bounding-box side) is head-sized.
 
@@ -516,7 +370,7 @@ def _build_scan(
 
 def _drop_bad_faces(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    cross = face_cross_products(v, f)
     area2 = np.linalg.norm(cross, axis=1)
     scale = float(np.max(v.max(0) - v.min(0)))
     # Zero area relative to the scan size: float64 cross products of distinct collinear
@@ -583,302 +437,13 @@ def _orient_outwards(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
     closed head both have their outward normals pointing away from the centroid on average.
     """
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cross = np.cross(b - a, c - a)
+    cross = face_cross_products(v, f)
     centre = v.mean(0)
     flux = float(np.einsum("ij,ij->", cross, (a + b + c) / 3.0 - centre))
     if flux < 0:
         log.info("%s: triangles were wound inwards; flipped them", where)
         return f[:, ::-1].copy()
     return f
-
-
-def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Areas ``(F,)`` of the triangles ``faces`` ``(F, 3)`` over ``vertices`` ``(V, 3)``
-    (squared units of the vertices)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
-                                axis=1)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals of a triangle mesh.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float
-    faces : (F, 3) int
-
-    Returns
-    -------
-    (V, 3) float64
-        Unit normals; isolated vertices get ``(0, 0, 1)``.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):  # three corners, not a loop over faces
-        np.add.at(n, f[:, k], cross)
-    return _normalise(n)
-
-
-def _normalise(n: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(n, axis=1)
-    out = np.empty_like(n)
-    ok = norm > 0
-    out[ok] = n[ok] / norm[ok, None]
-    out[~ok] = (0.0, 0.0, 1.0)
-    return out
-
-
-def estimate_point_normals(
-    points: np.ndarray, *, k: int = 16, viewpoint: np.ndarray | None = None,
-    neighbours: tuple[np.ndarray, np.ndarray] | None = None,
-) -> np.ndarray:
-    """Unit normals of a point cloud by PCA of the ``k`` nearest neighbours.
-
-    Parameters
-    ----------
-    points : (V, 3) float
-    k : int
-        Neighbours per point (including itself).
-    viewpoint : (3,) float, optional
-        Normals are flipped to face it. Default: oriented away from the centroid, which is
-        outwards for a head or an open face scan.
-    neighbours : ((V, k), (V, k)), optional
-        A precomputed ``cKDTree.query(points, k)`` result (distances, indices).
-
-    Returns
-    -------
-    (V, 3) float64
-    """
-    p = np.asarray(points, dtype=np.float64)
-    if neighbours is None:
-        k = int(min(max(k, 3), len(p)))
-        neighbours = cKDTree(p).query(p, k=k, workers=-1)
-    return _pca_normals(p, p, neighbours[1], viewpoint=viewpoint, centre=p.mean(0))
-
-
-def _pca_normals(points: np.ndarray, rows: np.ndarray, idx: np.ndarray, *,
-                 viewpoint: np.ndarray | None, centre: np.ndarray) -> np.ndarray:
-    """Unit PCA normals ``(M, 3)`` at ``rows`` ``(M, 3)`` from their neighbours' ids
-    ``idx`` ``(M, k)`` into ``points``, flipped to face ``viewpoint`` (else away from
-    ``centre``). Row by row, so any subset of points gets the values the whole cloud does."""
-    nb = points[idx].transpose(2, 0, 1)  # (3, M, k): contiguous per coordinate
-    nb = nb - nb.mean(axis=2, keepdims=True)
-    x, y, z = nb
-    xx, xy, xz = (np.einsum("nk,nk->n", x, c) for c in (x, y, z))
-    yy, yz, zz = np.einsum("nk,nk->n", y, y), np.einsum("nk,nk->n", y, z), \
-        np.einsum("nk,nk->n", z, z)
-    cov = np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1).reshape(-1, 3, 3)
-    normals = smallest_eigenvectors(cov)
-    towards = (np.asarray(viewpoint, dtype=np.float64) - rows if viewpoint is not None
-               else rows - centre)
-    normals[np.einsum("ij,ij->i", normals, towards) < 0] *= -1.0
-    return _normalise(normals)
-
-
-def _rim_flags(points: np.ndarray, rows: np.ndarray, normals: np.ndarray, dist: np.ndarray,
-               idx: np.ndarray) -> np.ndarray:
-    """:func:`cloud_boundary_mask` of ``rows`` ``(M, 3)`` with their unit normals and their
-    neighbours' distances and ids ``(M, k)``."""
-    offset = points[idx].mean(axis=1) - rows
-    offset -= np.einsum("ij,ij->i", offset, normals)[:, None] * normals
-    radius = dist[:, -1]
-    # Inside a uniformly sampled disc the neighbour centroid is ~0; at a straight rim it is
-    # 4/(3π) ≈ 0.42 of the neighbourhood radius. 0.25 separates the two with margin for noise.
-    return np.linalg.norm(offset, axis=1) > 0.25 * np.maximum(radius, 1e-12)
-
-
-#: Neighbours per point behind a point cloud's normals and rim flags.
-CLOUD_NEIGHBOURS = 16
-
-
-class CloudNeighbourhoods:
-    """A point cloud's ``k`` nearest neighbours per point, with the PCA normal and the rim
-    flag each gives, computed for the points asked for and kept.
-
-    A tracked 20k-point frame is only asked for the few thousand points the model's face
-    lands on, so the neighbour search and the PCA run on those; asking for all of them
-    gives exactly what :func:`estimate_point_normals` and :func:`cloud_boundary_mask`
-    compute for the whole cloud.
-
-    Parameters
-    ----------
-    points : (V, 3) float
-        The cloud (mm).
-    normals : (V, 3) float, optional
-        Normals that came with the cloud (normalised here); PCA normals otherwise.
-    k : int
-        Neighbours per point, itself included (at most ``V``).
-
-    Attributes
-    ----------
-    tree : scipy.spatial.cKDTree
-        Over ``points``; the closest-point index of the cloud shares it.
-    given_normals : (V, 3) float64 or None
-        The normals given, normalised.
-    """
-
-    def __init__(self, points: np.ndarray, *, normals: np.ndarray | None = None,
-                 k: int = CLOUD_NEIGHBOURS):
-        self.points = np.ascontiguousarray(points, dtype=np.float64)
-        n = len(self.points)
-        self.k = int(min(k, n))
-        self.tree = cKDTree(self.points)
-        self.centre = self.points.mean(0)
-        self.given_normals = None if normals is None else _normalise(
-            np.asarray(normals, dtype=np.float64))
-        self._normals = (np.zeros((n, 3)) if self.given_normals is None
-                         else self.given_normals)
-        self._rim = np.zeros(n, dtype=bool)
-        self._known = np.zeros(n, dtype=bool)
-        self._lock = threading.Lock()  # tracking computes a frame's ahead in a thread
-
-    def __getstate__(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._lock = threading.Lock()
-
-    def __len__(self) -> int:
-        return len(self.points)
-
-    def ensure(self, ids: np.ndarray) -> None:
-        """Compute the normals and rim flags of the points ``ids`` that lack them."""
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        if self._known[ids].all():
-            return
-        with self._lock:
-            self._compute(np.unique(ids[~self._known[ids]]))
-
-    def _compute(self, todo: np.ndarray) -> None:
-        rows = self.points[todo]
-        dist, idx = self.tree.query(rows, k=self.k, workers=-1 if len(todo) >= 20_000 else 1)
-        dist, idx = dist.reshape(len(todo), -1), idx.reshape(len(todo), -1)
-        if self.given_normals is None:
-            self._normals[todo] = _pca_normals(self.points, rows, idx, viewpoint=None,
-                                               centre=self.centre)
-        self._rim[todo] = _rim_flags(self.points, rows, self._normals[todo], dist, idx)
-        self._known[todo] = True
-
-    def normals_at(self, ids: np.ndarray) -> np.ndarray:
-        """Unit normals ``(Q, 3)`` of the points ``ids`` ``(Q,)``."""
-        self.ensure(ids)
-        return self._normals[ids]
-
-    def rim_at(self, ids: np.ndarray) -> np.ndarray:
-        """``(Q,)`` bool: the points ``ids`` lie at the rim of the sampled surface."""
-        self.ensure(ids)
-        return self._rim[ids]
-
-    @property
-    def normals(self) -> np.ndarray:
-        """Unit normals ``(V, 3)`` of every point."""
-        self.ensure(np.arange(len(self.points)))
-        return self._normals
-
-    @property
-    def rim(self) -> np.ndarray:
-        """``(V,)`` bool rim flags of every point."""
-        self.ensure(np.arange(len(self.points)))
-        return self._rim
-
-
-def smallest_eigenvectors(matrices: np.ndarray) -> np.ndarray:
-    """Unit eigenvectors ``(M, 3)`` of the smallest eigenvalue of symmetric ``(M, 3, 3)``.
-
-    Closed form instead of ``np.linalg.eigh``, which loops over the matrices in LAPACK
-    (3× slower for 20k neighbourhoods, measured): the eigenvalues from the trigonometric
-    solution of the characteristic cubic, then the eigenvector as the longest cross product
-    of two rows of ``A − λI``.
-    """
-    a = np.asarray(matrices, dtype=np.float64)
-    trace = np.trace(a, axis1=1, axis2=2) / 3.0
-    shifted = a - trace[:, None, None] * np.eye(3)
-    scale = np.sqrt(np.einsum("nij,nij->n", shifted, shifted) / 6.0)
-    safe = np.where(scale > 0, scale, 1.0)
-    b = shifted / safe[:, None, None]
-    half_det = (b[:, 0, 0] * (b[:, 1, 1] * b[:, 2, 2] - b[:, 1, 2] * b[:, 2, 1])
-                - b[:, 0, 1] * (b[:, 1, 0] * b[:, 2, 2] - b[:, 1, 2] * b[:, 2, 0])
-                + b[:, 0, 2] * (b[:, 1, 0] * b[:, 2, 1] - b[:, 1, 1] * b[:, 2, 0])) / 2.0
-    angle = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
-    smallest = trace + 2.0 * scale * np.cos(angle + 2.0 * np.pi / 3.0)
-    rows = a - smallest[:, None, None] * np.eye(3)
-    crosses = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
-                        np.cross(rows[:, 1], rows[:, 2])], axis=1)
-    lengths = np.einsum("nkj,nkj->nk", crosses, crosses)
-    best = crosses[np.arange(len(a)), np.argmax(lengths, axis=1)]
-    norm = np.linalg.norm(best, axis=1)
-    degenerate = norm < 1e-12 * np.maximum(np.abs(a).reshape(len(a), -1).max(axis=1), 1e-300)
-    out = best / np.where(degenerate, 1.0, norm)[:, None]
-    if degenerate.any():  # repeated smallest eigenvalue (a line or a point): fall back
-        out[degenerate] = np.linalg.eigh(a[degenerate])[1][:, :, 0]
-    return out
-
-
-def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16,
-                        neighbours: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """Points at the rim of a sampled surface: their neighbours lie mostly on one side.
-
-    Parameters
-    ----------
-    points : (V, 3) float
-    normals : (V, 3) float
-    k : int
-        Neighbours used.
-    neighbours : ((V, k), (V, k)), optional
-        A precomputed ``cKDTree.query(points, k)`` result (distances, indices).
-
-    Returns
-    -------
-    (V,) bool
-    """
-    p = np.asarray(points, dtype=np.float64)
-    if neighbours is None:
-        k = int(min(max(k, 4), len(p)))
-        neighbours = cKDTree(p).query(p, k=k, workers=-1)
-    dist, idx = neighbours
-    return _rim_flags(p, p, np.asarray(normals, dtype=np.float64), dist, idx)
-
-
-def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """Vertices on an edge used by exactly one triangle (borders and holes).
-
-    Parameters
-    ----------
-    faces : (F, 3) int
-    n_vertices : int
-
-    Returns
-    -------
-    (n_vertices,) bool
-    """
-    edges = boundary_edges(faces)
-    mask = np.zeros(n_vertices, dtype=bool)
-    mask[edges.reshape(-1)] = True
-    return mask
-
-
-def boundary_edges(faces: np.ndarray) -> np.ndarray:
-    """(B, 2) int64 edges used by exactly one triangle."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.sort(f[:, [[1, 2], [2, 0], [0, 1]]].reshape(-1, 2), axis=1)
-    counts = edge_use_counts(e)
-    return e[counts == 1]
-
-
-def edge_use_counts(edges: np.ndarray) -> np.ndarray:
-    """(E,) how often each row of sorted ``edges`` (E, 2) occurs among all rows."""
-    e = np.asarray(edges, dtype=np.int64)
-    if len(e) == 0:
-        return np.zeros(0, dtype=np.int64)
-    # 1-D keys: np.unique(axis=0) is ~15x slower. Safe for up to ~3e9 vertices.
-    key = e[:, 0] * (int(e.max()) + 1) + e[:, 1]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    return counts[inverse.reshape(-1)]
 
 
 def _first_occurrence(rows: np.ndarray) -> np.ndarray:

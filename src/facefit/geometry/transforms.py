@@ -8,17 +8,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from facefit.errors import InvalidInputError
+from facefit.geometry._arrays import as_points
 
 __all__ = ["Similarity", "umeyama"]
-
-
-def _as_points(points: np.ndarray, name: str) -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InvalidInputError(f"{name} must have shape (P, 3), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"{name} contains NaN or inf")
-    return arr
 
 
 @dataclass(frozen=True)
@@ -178,8 +170,8 @@ def umeyama(
     Similarity
         The transform with ``apply(source) ≈ target``.
     """
-    x = _as_points(source, "source")
-    y = _as_points(target, "target")
+    x = as_points(source, "source", rows="P", finite=True)
+    y = as_points(target, "target", rows="P", finite=True)
     if x.shape != y.shape:
         raise InvalidInputError(f"source {x.shape} and target {y.shape} differ in shape")
     if weights is None:

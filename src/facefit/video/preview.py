@@ -14,6 +14,7 @@ from os import PathLike
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from facefit.geometry.mesh import face_cross_products
 from facefit.models.base import FaceModel
 
 log = logging.getLogger(__name__)
@@ -50,8 +51,8 @@ def draw_mesh(image: np.ndarray, pixels: np.ndarray, camera_points: np.ndarray,
     faces : (F, 3)
     color : (3,) uint8
     """
-    a, b, c = (camera_points[faces[:, k]] for k in range(3))
-    normal = np.cross(b - a, c - a)
+    a = camera_points[faces[:, 0]]
+    normal = face_cross_products(camera_points, faces)
     front = np.einsum("ij,ij->i", normal, -a) > 0  # towards the camera at the origin
     tri = faces[front]
     edges = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]],

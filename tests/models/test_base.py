@@ -130,3 +130,18 @@ def test_constructor_rejects_out_of_range_landmarks(linear_model):
     with pytest.raises(InvalidInputError, match=r"landmark set 'x' holds vertex ids 0..99"):
         LinearFaceModel(linear_model.mean, linear_model.faces, linear_model.identity_basis,
                         linear_model.expression_basis, landmarks={"x": [0, 99]})
+
+
+def test_constant_jacobians_are_what_the_capability_says(any_model):
+    """``has_constant_jacobians``: a fit may compute the Jacobians once exactly when they
+    are the same at any coefficients (linear), and must not when they change (multilinear:
+    bilinear in ``(θ, ψ)``, each Jacobian is linear in the other block)."""
+    theta, psi = random_coefficients(any_model, seed=4)
+    pairs = [(any_model.identity_jacobian(None, None), any_model.identity_jacobian(theta, psi)),
+             (any_model.expression_jacobian(None, None),
+              any_model.expression_jacobian(theta, psi))]
+    constant = all(np.array_equal(a, b) for a, b in pairs)
+    assert any_model.has_constant_jacobians == constant
+    assert any_model.has_constant_jacobians == (any_model.kind == "linear")
+    # the capability carries over to the models derived from it
+    assert any_model.subdivided().has_constant_jacobians == any_model.has_constant_jacobians

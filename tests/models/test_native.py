@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from types import MappingProxyType
 
 import numpy as np
 import pytest
@@ -237,3 +238,66 @@ def test_inconsistent_subdivided_bases_name_the_file(linear_model, tmp_path, cha
     np.savez(tmp_path / "bad.npz", **dict(arrays, **change))
     with pytest.raises(FileFormatError, match=r"bad.npz: .*" + message):
         load_native(tmp_path / "bad.npz")
+
+
+# ------------------------------------------------- model classes: stored by their kind tag
+class _Scaled(facefit.LinearFaceModel):
+    """A subclass without a tag of its own: stored and read back as its parent's kind."""
+
+
+def test_subclass_without_its_own_kind_is_stored_as_its_parent(linear_model, tmp_path):
+    scaled = _Scaled(linear_model.mean, linear_model.faces, linear_model.identity_basis,
+                     linear_model.expression_basis,
+                     expression_names=linear_model.expression_names)
+    save_native(scaled, tmp_path / "scaled.npz")
+    back = load_native(tmp_path / "scaled.npz")
+    assert type(back) is facefit.LinearFaceModel and back.kind == "linear"
+    np.testing.assert_array_equal(back.instance(), scaled.instance())
+
+
+def test_a_new_model_class_is_saved_and_loaded_by_its_kind(monkeypatch, linear_model, tmp_path):
+    """The format names no model class: a subclass with its own ``kind`` and basis arrays
+    round-trips, bit for bit, with nothing added to :mod:`facefit.models.native`."""
+    from facefit.models import native
+
+    monkeypatch.setattr(native, "_MODEL_CLASSES", dict(native._MODEL_CLASSES))
+
+    class Shifted(facefit.LinearFaceModel):  # one more per-vertex array, (N, 3)
+        kind = "shifted"
+        basis_ndims = MappingProxyType({**facefit.LinearFaceModel.basis_ndims, "shift": 2})
+
+        def __init__(self, mean, faces, identity_basis, expression_basis, shift, **kwargs):
+            super().__init__(mean, faces, identity_basis, expression_basis, **kwargs)
+            self.shift = np.asarray(shift, dtype=np.float64)
+
+        def instance(self, identity=None, expression=None):
+            return super().instance(identity, expression) + self.shift
+
+        def basis_arrays(self):
+            return {**super().basis_arrays(), "shift": self.shift}
+
+        @classmethod
+        def from_basis_arrays(cls, mean, faces, bases, **kwargs):
+            return cls(mean, faces, bases["identity_basis"], bases["expression_basis"],
+                       bases["shift"], **kwargs)
+
+    shift = np.random.default_rng(3).normal(size=linear_model.mean.shape)
+    model = Shifted(linear_model.mean, linear_model.faces, linear_model.identity_basis,
+                    linear_model.expression_basis, shift,
+                    expression_names=linear_model.expression_names,
+                    identity=linear_model.identity, landmarks=linear_model.landmarks,
+                    regions=linear_model.regions)
+    assert model.has_constant_jacobians  # inherited from the linear model
+    for person, name in ((model, "plain"), (_personalised(model), "person")):
+        save_native(person, tmp_path / f"{name}.npz")
+        back = load_native(tmp_path / f"{name}.npz")
+        assert type(back) is Shifted
+        assert_same_model(back, person, np.float64)
+        np.testing.assert_array_equal(back.instance(), person.instance())
+    assert int(_stored(tmp_path / "person.npz")["basis_levels"]) == 1  # shift stored coarse
+    with pytest.raises(TypeError, match=r"model kind 'shifted' is taken by"):
+        type("Other", (facefit.LinearFaceModel,), {"kind": "shifted"})
+    np.savez(tmp_path / "kind.npz", **dict(model_arrays(model), kind=np.array("tensorial")))
+    with pytest.raises(FileFormatError, match=r"expected kind 'linear' or 'multilinear' or "
+                                              r"'shifted', found 'tensorial'"):
+        load_native(tmp_path / "kind.npz")

@@ -18,8 +18,8 @@ Apple Live Link Face CSV (Epic's iOS app)
 Pose columns (facefit's similarity transform, Live Link's head/eye rotations) are kept
 apart from the expression weights in :attr:`ExpressionCurves.pose`; :func:`head_pose`
 turns facefit's into a glTF head animation. Weights outside ``[0, 1]`` are reported by
-column and frame (Blender clamps them). :func:`write_live_link` writes curves as a Live Link
-Face CSV.
+column and frame (Blender clamps them). Writing curves as a Live Link Face CSV is
+:func:`facefit.animation.livelink.write_live_link`.
 """
 
 from __future__ import annotations
@@ -216,8 +216,9 @@ def map_curves_to_model(curves: ExpressionCurves, model: FaceModel) -> MappedCur
     where = f"{curves.source}: " if curves.source else ""
     if curves.names and not mapping.pairs:
         raise InvalidInputError(
-            f"{where}none of the {len(curves.names)} curve columns ({_preview(curves.names)}) "
-            f"matches an expression of model {model.name!r} ({_preview(model.expression_names)})"
+            f"{where}none of the {len(curves.names)} curve columns "
+            f"({preview_names(curves.names)}) matches an expression of model "
+            f"{model.name!r} ({preview_names(model.expression_names)})"
         )
     if mapping.unmapped:
         log.warning("%s%d curve column(s) match no expression of %s and are ignored: %s",
@@ -230,7 +231,8 @@ def map_curves_to_model(curves: ExpressionCurves, model: FaceModel) -> MappedCur
                         mapping)
 
 
-def _preview(names, n: int = 6) -> str:
+def preview_names(names, n: int = 6) -> str:
+    """The first ``n`` of ``names``, comma-separated, with ", ..." when there are more."""
     names = list(names)
     return ", ".join(names[:n]) + (", ..." if len(names) > n else "")
 
@@ -269,7 +271,7 @@ def read_curves(path: str | PathLike, *, fps: float = 30.0) -> ExpressionCurves:
             raise FileFormatError(
                 path, "expected a facefit coefficients.csv (first column 'frame') or a Live "
                       "Link Face CSV (columns 'Timecode', 'BlendShapeCount'), found columns "
-                      f"{_preview(header)}")
+                      f"{preview_names(header)}")
     except InvalidInputError as exc:  # e.g. times beyond MAX_TIME_S
         raise FileFormatError(path, str(exc)) from None
     weights = curves.weights
@@ -438,7 +440,7 @@ def _live_link(path: Path, header: list[str], rows: list[list[str]], lines: list
     missing = [c for c in LIVE_LINK_NAMES if c not in header]
     if missing:
         raise FileFormatError(path, f"line 1: missing Live Link Face blendshape column(s) "
-                                    f"{_preview(missing, 8)} ({len(missing)} of 52)")
+                                    f"{preview_names(missing, 8)} ({len(missing)} of 52)")
     pose_names = [c for c in LIVE_LINK_POSE_NAMES if c in header]
     reserved = {"Timecode", "BlendShapeCount", *pose_names}
     # Extra columns are kept as curves so that map_curves_to_model reports them.
@@ -498,86 +500,3 @@ def head_pose(curves: ExpressionCurves) -> tuple[np.ndarray, np.ndarray] | None:
                                 f"pose scale {scale[k]:g}; it must be positive")
     unit = _MM_PER_UNIT[np.argmin(np.abs(np.log(scale[:, None] * _MM_PER_UNIT[None])), axis=1)]
     return pose[:, 1:4].copy(), pose[:, 4:7] * (unit[:, None] * 1e-3)
-
-
-# ------------------------------------------------------------------ Live Link Face export
-#: ``BlendShapeCount`` of Live Link Face files: 52 blendshapes and 9 head/eye rotations.
-LIVE_LINK_SHAPE_COUNT = len(LIVE_LINK_NAMES) + len(LIVE_LINK_POSE_NAMES)
-
-
-def live_link_timecodes(times: np.ndarray, fps: float) -> list[str]:
-    """``HH:MM:SS:FF.fff`` timecodes of ``times`` (s, ``>= 0``) at ``fps`` frames per second.
-
-    The inverse of the reader: ``t = HH·3600 + MM·60 + SS + (FF + 0.fff) / fps``, exact to
-    half a thousandth of a frame.
-    """
-    t = np.asarray(times, dtype=np.float64)
-    seconds = np.floor(t).astype(np.int64)
-    milliframes = np.round((t - seconds) * fps * 1000).astype(np.int64)
-    carry = milliframes >= round(fps * 1000)  # rounded up to the next second
-    seconds[carry] += 1
-    milliframes[carry] = 0
-    frame, sub = np.divmod(milliframes, 1000)
-    return [f"{s // 3600:02d}:{s // 60 % 60:02d}:{s % 60:02d}:{f:02d}.{m:03d}"
-            for s, f, m in zip(seconds.tolist(), frame.tolist(), sub.tolist(), strict=True)]
-
-
-def write_live_link(curves: ExpressionCurves, path: str | PathLike, *, fps: float = 60.0,
-                    overwrite: bool = False, head_rotation: np.ndarray | None = None
-                    ) -> NameMap:
-    """Write curves as an Apple Live Link Face CSV (the layout :func:`read_curves` reads).
-
-    Columns ``Timecode, BlendShapeCount``, the 52 Live Link blendshapes (any spelling of the
-    curve names is matched, see :func:`facefit.animation.names.name_map`; shapes without a
-    curve are 0) and the 9 head and eye rotations (0 unless ``head_rotation`` gives the
-    head's). Times start at ``00:00:00:00.000``; reading the file back with the same
-    ``fps`` gives the same times (to a thousandth of a frame) and weights (to 1e-7).
-
-    Parameters
-    ----------
-    curves : ExpressionCurves
-    path : str or PathLike
-        The ``.csv`` to write (atomically).
-    fps : float, keyword-only
-        The timecodes' frame rate.
-    overwrite : bool, keyword-only
-        Replace an existing file.
-    head_rotation : (T, 3) array, keyword-only, optional
-        ``HeadYaw, HeadPitch, HeadRoll`` per row in radians (the eye rotations stay 0).
-
-    Returns
-    -------
-    NameMap
-        How curve columns became Live Link columns (``unmapped``: columns left out).
-    """
-    from facefit._atomic import atomic_path, check_output_file
-
-    fps = check_fps(fps)
-    path = Path(path)
-    mapping = name_map(curves.names, LIVE_LINK_NAMES)
-    if curves.names and not mapping.pairs:
-        raise InvalidInputError(f"none of the curve columns ({_preview(curves.names)}) is an "
-                                "ARKit blendshape; nothing to write to Live Link")
-    check_output_file(path, overwrite=overwrite)
-    weights = mapping.apply(curves.weights)
-    codes = live_link_timecodes(curves.times - curves.times[0], fps)
-    header = ["Timecode", "BlendShapeCount", *LIVE_LINK_NAMES, *LIVE_LINK_POSE_NAMES]
-    rotations = np.zeros((curves.n_frames, len(LIVE_LINK_POSE_NAMES)))
-    if head_rotation is not None:
-        head = np.asarray(head_rotation, dtype=np.float64)
-        if head.shape != (curves.n_frames, 3) or not np.all(np.isfinite(head)):
-            raise InvalidInputError(f"head_rotation must be ({curves.n_frames}, 3) finite "
-                                    f"yaw, pitch, roll; got {head.shape}")
-        rotations[:, :3] = head
-    # one C-level format per row instead of a Python loop over cells
-    row_format = ",".join(["%.7g"] * (len(LIVE_LINK_NAMES) + len(LIVE_LINK_POSE_NAMES)))
-    lines = [",".join(header)]
-    lines.extend(f"{code},{LIVE_LINK_SHAPE_COUNT},{row_format % tuple(w)}"
-                 for code, w in zip(codes, np.hstack([weights, rotations]).tolist(),
-                                    strict=True))
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    if mapping.unmapped:
-        log.warning("%d curve column(s) are not ARKit blendshapes and were left out: %s",
-                    len(mapping.unmapped), ", ".join(mapping.unmapped))
-    return mapping

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from facefit._atomic import atomic_path
-from facefit.animation.curves import ExpressionCurves, write_live_link
+from facefit.animation.curves import ExpressionCurves
+from facefit.animation.livelink import write_live_link
 from facefit.errors import InvalidInputError
 from facefit.fitting.video import FITTED, LOST, VideoTrackingResult, head_angles
 from facefit.models.base import FaceModel

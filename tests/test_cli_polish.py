@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from facefit.cli import _setup_logging, app
+from facefit.cli import app
+from facefit.cli._common import _setup_logging
 
 runner = CliRunner()
 EXAMPLES = Path(str(files("facefit") / "examples"))

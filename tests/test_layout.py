@@ -21,9 +21,6 @@ MAX_LINES = 500
 #: An entry goes when its module is split or shrinks below the limit; the test below
 #: fails on entries that no longer need to be here.
 LONG_MODULES: dict[str, str] = {
-    "cli.py": "being split (issue 11): one module per subcommand in facefit/cli/",
-    "fitting/video.py": "being split (issue 11): camera and landmark fit moved out, the "
-                        "video pipeline stays",
     "animation/curves.py": "not yet reviewed (issue 11 did not cover animation/): one "
                            "concept, expression curves in their two CSV layouts, read and "
                            "written in one place",

@@ -107,7 +107,7 @@ def test_camera_projection_and_head_angles():
 
 def test_identity_from_video_lowers_the_error(model):
     """A person unlike the mean: estimating the identity from key frames fits better."""
-    from facefit.fitting.video import _key_frames, estimate_identity
+    from facefit.fitting.reprojection import estimate_identity, key_frames
 
     person = model.with_mean(model.instance(np.random.default_rng(3).normal(0, 1.0,
                                                                           model.n_identity)))
@@ -115,7 +115,7 @@ def test_identity_from_video_lowers_the_error(model):
     fixed = LandmarkFitter(model, corr, camera, VideoOptions(calibrate_landmarks=False))
     _, _, _, err_fixed, _ = fit_frames(fixed, observed, detected, 30)
     video = LandmarkFitter(model, corr, camera, VideoOptions(calibrate_landmarks=False))
-    estimate_identity(video, observed, detected, _key_frames(list(range(30)), 10))
+    estimate_identity(video, observed, detected, key_frames(list(range(30)), 10))
     _, _, _, err_video, _ = fit_frames(video, observed, detected, 30)
     fixed_mean = np.mean([e.mean() for e in err_fixed.values()])
     video_mean = np.mean([e.mean() for e in err_video.values()])

@@ -5,7 +5,8 @@
 fit of the rotation, the translation and the expression weights to the reprojection error
 of the model points that correspond to the detector's landmarks, under the expression
 priors of :mod:`facefit.fitting.priors` and temporal terms towards the previous frame;
-each step an exact bounded quadratic solve.
+each step an exact bounded quadratic solve. :func:`estimate_identity` fits one identity
+to a few key frames of a video the same way.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.linalg as la
 from scipy.spatial.transform import Rotation
 
 from facefit.errors import FacefitError
@@ -245,3 +247,67 @@ class LandmarkFitter:
                 state.psi[pins] = 0.0
         return state, self.residuals(state, observed)
 
+
+def key_frames(fitted: list[int], count: int) -> list[int]:
+    """At most ``count`` evenly spaced entries of ``fitted`` (frame indices, in order)."""
+    if len(fitted) <= count:
+        return list(fitted)
+    picks = np.linspace(0, len(fitted) - 1, count).round().astype(int)
+    return [fitted[i] for i in np.unique(picks)]
+
+
+def estimate_identity(fitter: LandmarkFitter, observations: dict[int, np.ndarray],
+                      detected: dict[int, np.ndarray], keys: list[int], *,
+                      rounds: int = 4, identity: bool = True) -> np.ndarray:
+    """One identity for the person from key frames: alternately refit each key frame's pose
+    and expression, then take the exact Gauss–Newton step in the identity (its N(0, 1)
+    prior weighted by ``identity_prior_weight``; skipped when ``identity`` is False) and,
+    with ``calibrate_landmarks``, in the per-landmark offsets (independent 3 × 3 solves),
+    for ``rounds`` rounds.
+
+    Returns
+    -------
+    (n_id,) the identity coefficients; ``fitter`` is left set to them and the offsets.
+    """
+    opts = fitter.options
+    theta = fitter.identity.copy()
+    n_id = len(theta)
+    states = {k: fitter.fit(observations[k], fitter.initial_state(detected[k]), None,
+                            opts.initial_iterations)[0] for k in keys}
+    prior = opts.identity_prior_weight * len(fitter.corr) * len(keys)
+    id_basis = fitter.identity_basis() if identity else None  # linear models: constant
+    n_l = len(fitter.corr)
+    for _ in range(rounds):
+        h = prior * np.eye(n_id)
+        g = -prior * theta
+        h_off = np.zeros((n_l, 3, 3))
+        g_off = np.zeros((n_l, 3))
+        for k in keys:
+            state = states[k]
+            r_mat = Rotation.from_rotvec(state.rotvec).as_matrix()
+            cam = fitter.points(state)
+            res = fitter.camera.project(cam) - observations[k]
+            err = np.linalg.norm(res, axis=1)
+            w = fitter.corr.weights * np.where(err > opts.huber_px,
+                                               opts.huber_px / np.maximum(err, 1e-12), 1.0)
+            jp = np.einsum("lij,jk->lik", fitter.camera.jacobian(cam), r_mat)  # (L, 2, 3)
+            h_off += np.einsum("l,lij,lik->ljk", w, jp, jp)
+            g_off -= np.einsum("l,lij,li->lj", w, jp, res)
+            if identity:
+                jac = np.einsum("lij,ljn->lin", jp, id_basis).reshape(-1, n_id)
+                wr = np.repeat(w, 2)
+                h += jac.T @ (jac * wr[:, None])
+                g -= jac.T @ (wr * res.reshape(-1))
+        if identity:
+            theta = theta + la.solve(h, g, assume_a="pos")
+        if opts.calibrate_landmarks:
+            ridge = opts.landmark_offset_weight * len(keys)
+            h_off += ridge * np.eye(3)
+            g_off -= ridge * fitter.offsets
+            fitter.offsets = fitter.offsets + np.linalg.solve(h_off, g_off[..., None])[..., 0]
+        fitter.set_identity(theta)
+        if identity and not fitter.model.has_constant_jacobians:
+            id_basis = fitter.identity_basis()
+        states = {k: fitter.fit(observations[k], states[k], None, opts.iterations)[0]
+                  for k in keys}
+    return theta

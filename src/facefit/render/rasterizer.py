@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from facefit.errors import InvalidInputError
+from facefit.geometry.mesh import face_cross_products
 from facefit.render._checks import _color, _colormap, _faces, _points, _vector3
 from facefit.render.camera import Camera, _to_camera, camera_for
 
@@ -351,14 +352,10 @@ def _shading(vertices: np.ndarray, faces: np.ndarray, rotation: np.ndarray, f: n
     """
     if len(f) == 0:
         return np.zeros(0)
-    # Normals are rotated into the camera frame per vertex / face, before the (many more)
-    # pixels see them; column arrays avoid numpy's slow small-matrix products.
-    cam = _to_camera(vertices, rotation)
-    tri = cam[:, faces.T]  # (3 coordinates, 3 corners, F)
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    face_normals = np.stack([e1[1] * e2[2] - e1[2] * e2[1],
-                             e1[2] * e2[0] - e1[0] * e2[2],
-                             e1[0] * e2[1] - e1[1] * e2[0]])  # (3, F), 2 * area * n
+    # The mesh's face cross products (2 * area * n), rotated into the camera frame per face,
+    # before the (many more) pixels see them; column arrays avoid numpy's slow small-matrix
+    # products.
+    face_normals = _to_camera(face_cross_products(vertices, faces), rotation)  # (3, F)
     # Flip by the triangle's facing so back faces of open meshes (seen from behind) are lit.
     facing = np.where(face_normals[2, f] < 0, -1.0, 1.0)
     if smooth:

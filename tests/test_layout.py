@@ -20,11 +20,7 @@ MAX_LINES = 500
 #: Modules allowed past MAX_LINES, each with its reason (path relative to src/facefit).
 #: An entry goes when its module is split or shrinks below the limit; the test below
 #: fails on entries that no longer need to be here.
-LONG_MODULES: dict[str, str] = {
-    "animation/curves.py": "not yet reviewed (issue 11 did not cover animation/): one "
-                           "concept, expression curves in their two CSV layouts, read and "
-                           "written in one place",
-}
+LONG_MODULES: dict[str, str] = {}
 
 
 def package_modules() -> dict[str, Path]:

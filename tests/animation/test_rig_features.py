@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from facefit.animation import map_curves_to_model, read_curves, write_gltf
-from facefit.animation.curves import ExpressionCurves, head_pose, outside_unit_range
-from facefit.animation.gltf import target_normal_deltas, vertex_normals
+from facefit.animation.curves import ExpressionCurves, outside_unit_range
+from facefit.animation.gltf import head_pose, target_normal_deltas, vertex_normals
 from facefit.animation.livelink import live_link_timecodes, write_live_link
 from facefit.animation.names import LIVE_LINK_NAMES
 from facefit.cli import app

@@ -16,10 +16,10 @@ Apple Live Link Face CSV (Epic's iOS app)
     fraction ``.fff``. Times are shifted so that the first row is at 0 s.
 
 Pose columns (facefit's similarity transform, Live Link's head/eye rotations) are kept
-apart from the expression weights in :attr:`ExpressionCurves.pose`; :func:`head_pose`
-turns facefit's into a glTF head animation. Weights outside ``[0, 1]`` are reported by
-column and frame (Blender clamps them). Writing curves as a Live Link Face CSV is
-:func:`facefit.animation.livelink.write_live_link`.
+apart from the expression weights in :attr:`ExpressionCurves.pose`;
+:func:`facefit.animation.gltf.head_pose` turns facefit's into a glTF head animation.
+Weights outside ``[0, 1]`` are reported by column and frame (Blender clamps them). Writing
+curves as a Live Link Face CSV is :func:`facefit.animation.livelink.write_live_link`.
 """
 
 from __future__ import annotations
@@ -468,35 +468,3 @@ def _live_link(path: Path, header: list[str], rows: list[list[str]], lines: list
     _check_increasing(path, times, lines, "Timecode")
     return ExpressionCurves(times - times[0], names, weights, pose_names, pose, frames,
                             str(path), "live_link")
-
-
-# --------------------------------------------------------------------------- head pose
-#: Millimetres per unit of the frames a facefit pose may be in (mm, cm, m).
-_MM_PER_UNIT = np.array([1.0, 10.0, 1000.0])
-
-
-def head_pose(curves: ExpressionCurves) -> tuple[np.ndarray, np.ndarray] | None:
-    """The head pose of facefit curves as glTF wants it, or ``None`` without pose columns.
-
-    facefit's pose maps model millimetres into each frame's own units (``scale`` ≈ 1 for a
-    frame in mm, 0.001 in metres). The unit of each row is the one that brings the scale
-    nearest to 1; the scale itself (a few per cent of size correction) is left out, as the
-    rig keeps the model's size.
-
-    Returns
-    -------
-    rotvec : (T, 3) float64
-        Rotation vectors (radians), model frame → frame.
-    translation : (T, 3) float64
-        Translations in metres.
-    """
-    if curves.fmt != "facefit" or list(curves.pose_names) != list(FACEFIT_POSE_NAMES):
-        return None
-    pose = curves.pose
-    scale = pose[:, 0]
-    if np.any(scale <= 0):
-        k = int(np.flatnonzero(scale <= 0)[0])
-        raise InvalidInputError(f"{curves.source or 'curves'}: frame {curves.frames[k]!r} has "
-                                f"pose scale {scale[k]:g}; it must be positive")
-    unit = _MM_PER_UNIT[np.argmin(np.abs(np.log(scale[:, None] * _MM_PER_UNIT[None])), axis=1)]
-    return pose[:, 1:4].copy(), pose[:, 4:7] * (unit[:, None] * 1e-3)

@@ -20,7 +20,7 @@ intended:
   them out: 12 bytes per vertex and target less, see the README for the measured sizes). Plain
   (non-sparse) accessors, with the ``min``/``max`` the spec requires for positions.
 - With a head pose (facefit's ``coefficients.csv`` pose columns, see
-  :func:`facefit.animation.curves.head_pose`), the animation also drives the node's
+  :func:`head_pose`), the animation also drives the node's
   ``rotation`` and ``translation`` (metres, in the frames' camera coordinates).
 - ``mesh.weights`` (the rest pose) are all zero.
 
@@ -47,7 +47,12 @@ import numpy as np
 import pygltflib as gl
 
 from facefit._atomic import atomic_path, check_output_file
-from facefit.animation.curves import check_times, check_weights
+from facefit.animation.curves import (
+    FACEFIT_POSE_NAMES,
+    ExpressionCurves,
+    check_times,
+    check_weights,
+)
 from facefit.errors import InvalidInputError
 from facefit.geometry.mesh import face_cross_products
 from facefit.models.base import FaceModel
@@ -356,7 +361,7 @@ def write_gltf(model: FaceModel, weights: np.ndarray, times: np.ndarray,
         replaced. A folder is never replaced.
     head_pose : ((T, 3), (T, 3)) array_like, optional, keyword-only
         Rotation vectors (radians) and translations (metres) of the head per keyframe
-        (e.g. :func:`facefit.animation.curves.head_pose`): the animation then also drives
+        (e.g. :func:`head_pose`): the animation then also drives
         the node's rotation and translation.
     target_normals : bool, keyword-only
         Write ``NORMAL`` offsets in every morph target (default); ``False`` leaves them out
@@ -453,3 +458,34 @@ def read_gltf_json(path: str | PathLike) -> dict:
         length = int.from_bytes(data[12:16], "little")
         return json.loads(data[20:20 + length])
     return json.loads(data)
+
+
+#: Millimetres per unit of the frames a facefit pose may be in (mm, cm, m).
+_MM_PER_UNIT = np.array([1.0, 10.0, 1000.0])
+
+
+def head_pose(curves: ExpressionCurves) -> tuple[np.ndarray, np.ndarray] | None:
+    """The head pose of facefit curves as glTF wants it, or ``None`` without pose columns.
+
+    facefit's pose maps model millimetres into each frame's own units (``scale`` ≈ 1 for a
+    frame in mm, 0.001 in metres). The unit of each row is the one that brings the scale
+    nearest to 1; the scale itself (a few per cent of size correction) is left out, as the
+    rig keeps the model's size.
+
+    Returns
+    -------
+    rotvec : (T, 3) float64
+        Rotation vectors (radians), model frame → frame.
+    translation : (T, 3) float64
+        Translations in metres.
+    """
+    if curves.fmt != "facefit" or list(curves.pose_names) != list(FACEFIT_POSE_NAMES):
+        return None
+    pose = curves.pose
+    scale = pose[:, 0]
+    if np.any(scale <= 0):
+        k = int(np.flatnonzero(scale <= 0)[0])
+        raise InvalidInputError(f"{curves.source or 'curves'}: frame {curves.frames[k]!r} has "
+                                f"pose scale {scale[k]:g}; it must be positive")
+    unit = _MM_PER_UNIT[np.argmin(np.abs(np.log(scale[:, None] * _MM_PER_UNIT[None])), axis=1)]
+    return pose[:, 1:4].copy(), pose[:, 4:7] * (unit[:, None] * 1e-3)

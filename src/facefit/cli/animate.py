@@ -58,8 +58,8 @@ def animate_command(
         write_gltf,
         write_mesh_sequence,
     )
-    from facefit.animation.curves import check_fps, head_pose
-    from facefit.animation.gltf import check_gltf_output
+    from facefit.animation.curves import check_fps
+    from facefit.animation.gltf import check_gltf_output, head_pose
     from facefit.animation.sequences import SIDECAR
     from facefit.errors import InvalidInputError
     from facefit.models import load_model

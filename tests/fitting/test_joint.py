@@ -17,12 +17,12 @@ from facefit.fitting.joint import (
     joint_hessian,
     joint_step,
     normal_offset_step,
-    pose_increment,
 )
 from facefit.fitting.solver import CoefficientBounds, Jacobians
 from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.subdivision import repeated_midpoint_subdivision
 from facefit.geometry.transforms import Similarity
+from facefit.geometry.transforms import similarity_increment as pose_increment
 from facefit.models.multilinear import hosvd_model
 
 

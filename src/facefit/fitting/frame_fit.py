@@ -20,7 +20,6 @@ import scipy.sparse as sp
 
 from facefit.fitting.bounded_qp import solve_bounded_quadratic
 from facefit.fitting.correspondences import annealed, candidate_mask, find_correspondences
-from facefit.fitting.joint import pose_increment
 from facefit.fitting.priors import (
     exclusive_pairs,
     exclusive_pins,
@@ -31,7 +30,7 @@ from facefit.fitting.priors import (
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.mesh import face_cross_products
 from facefit.geometry.scan import Scan
-from facefit.geometry.transforms import Similarity
+from facefit.geometry.transforms import Similarity, increment_plane_rows, similarity_increment
 from facefit.models.base import FaceModel
 
 log = logging.getLogger(__name__)
@@ -215,9 +214,7 @@ class FrameFitter:
             n = corr.normals[ok] @ rotation.T      # scan normals, scan frame
             centre = moved.mean(axis=0)
             offset = moved - centre
-            columns = [np.cross(offset, n), n]
-            if s.fit_scale:
-                columns.append(np.einsum("ij,ij->i", n, offset)[:, None])
+            columns = [increment_plane_rows(offset, n, with_scale=s.fit_scale)]
             columns.append(scale * np.einsum("ic,cd,idk->ik", n, rotation,
                                              self.sub_jacobian[ok]))
             rows = np.concatenate(columns, axis=1)
@@ -236,7 +233,7 @@ class FrameFitter:
                                            np.maximum(step_upper, lower))
             psi = step[q:]
             # the increment acts in the frame's coordinates, about the matched points
-            pose = pose_increment(step[:q], centre).compose(pose)
+            pose = similarity_increment(step[:q], centre).compose(pose)
         return FrameResult(pose, psi, median, accepted)
 
 

@@ -38,11 +38,10 @@ import dataclasses
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial.transform import Rotation
 
 from facefit.fitting.bounded_qp import solve_bounded_quadratic
 from facefit.fitting.solver import CoefficientBounds, Jacobians, factor_spd
-from facefit.geometry.transforms import Similarity
+from facefit.geometry.transforms import Similarity, increment_jacobian, similarity_increment
 
 #: Prior weight on each pose increment (per unit of rotation in radians and of translation
 #: in mm): only keeps the system definite when a scan barely constrains a direction.
@@ -108,32 +107,6 @@ class JointPriors:
     expression_sparsity: np.ndarray
     with_scale: bool = False
     scale_bounds: tuple | None = None
-
-
-def pose_columns(points: np.ndarray, centre: np.ndarray, with_scale: bool) -> np.ndarray:
-    """Jacobian ``(N, 3, q)`` of ``T(x)`` at ``δ = 0`` for points ``(N, 3)``.
-
-    Columns: rotation ``ω`` (3, ``∂/∂ω (ω × v) = −[v]×``), translation ``τ`` (3) and, with
-    ``with_scale``, the scale ``σ`` (``v``), where ``v = x − g``.
-    """
-    v = points - centre
-    q = 7 if with_scale else 6
-    out = np.zeros((len(points), 3, q))
-    # e_j × v for the unit axes e_j
-    out[:, 0, 1], out[:, 0, 2] = v[:, 2], -v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = -v[:, 2], v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = v[:, 1], -v[:, 0]
-    out[:, [0, 1, 2], [3, 4, 5]] = 1.0
-    if with_scale:
-        out[:, :, 6] = v
-    return out
-
-
-def pose_increment(step: np.ndarray, centre: np.ndarray) -> Similarity:
-    """The model-frame motion ``T`` of a pose increment ``(ω, τ[, σ])`` about ``centre``."""
-    spin = Rotation.from_rotvec(step[:3]).as_matrix()
-    grow = float(np.exp(step[6])) if len(step) > 6 else 1.0   # 1 + σ to first order, > 0
-    return Similarity(grow, spin, centre + step[3:6] - grow * spin @ centre)
 
 
 def _rows_along(jacobians: Jacobians, rows: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -203,7 +176,7 @@ def joint_hessian(scans: list[ScanData], priors: JointPriors) -> np.ndarray:
         hessian[ex[k], :n_id] += cross.T
         hessian[ex[k], ex[k]] += jac.gram(metric, 1, 1)
         # point targets' pose columns
-        columns = pose_columns(s.instance, s.centre, priors.with_scale)
+        columns = increment_jacobian(s.instance, s.centre, with_scale=priors.with_scale)
         weighted = s.point_weights[:, None, None] * columns
         coupling = _pull_back(jac, weighted)                     # (n_id + n_ex, q)
         pp = np.einsum("ncq,ncr->qr", columns, weighted)
@@ -251,7 +224,7 @@ def joint_gradient(scans: list[ScanData], priors: JointPriors, identity: np.ndar
         g_id, g_ex = s.jacobians.transpose(force)
         gradient[:n_id] += g_id
         gradient[ex[k]] = g_ex
-        columns = pose_columns(m, s.centre, priors.with_scale)
+        columns = increment_jacobian(m, s.centre, with_scale=priors.with_scale)
         gradient[pose[k]] = np.einsum("ncq,nc->q", columns, force)
     precision, _, _ = priors.bounds.stacked(n_scans)
     current = np.concatenate([identity, np.asarray(expressions).ravel()])
@@ -303,7 +276,7 @@ def joint_step(scans: list[ScanData], priors: JointPriors, identity: np.ndarray,
     at_upper[: len(current)] = current >= upper
     step = solve_bounded_quadratic(hessian, -gradient, lo, hi, active=(at_lower, at_upper))
     coefficients = current + step[: len(current)]
-    motions = [pose_increment(step[len(current) + k * q: len(current) + (k + 1) * q],
+    motions = [similarity_increment(step[len(current) + k * q: len(current) + (k + 1) * q],
                               s.centre) for k, s in enumerate(scans)]
     return JointStep(coefficients[:n_id], coefficients[n_id:].reshape(n_scans, n_ex),
                      motions, hessian)

@@ -11,12 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from facefit.errors import FittingError, InvalidInputError
 from facefit.geometry._arrays import as_points
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.transforms import Similarity, umeyama
+from facefit.geometry.transforms import Similarity, point_to_plane_step, umeyama
 
 __all__ = ["IcpResult", "icp_similarity"]
 
@@ -142,8 +141,8 @@ def icp_similarity(
         inlier_fraction = float(inl.mean())
         rms = float(np.sqrt(np.average(distance[inl] ** 2, weights=w_all[inl])))
         if point_to_plane and not target.is_point_cloud:
-            delta = _point_to_plane_step(
-                y[inl], surface[inl], normal[inl], w_all[inl], with_scale
+            delta = point_to_plane_step(
+                y[inl], surface[inl], normal[inl], w_all[inl], with_scale=with_scale
             )
         else:
             delta = umeyama(y[inl], surface[inl], w_all[inl], with_scale=with_scale)
@@ -160,47 +159,3 @@ def icp_similarity(
         if move < tolerance * spread * transform.scale:
             break
     return IcpResult(transform, rms, inlier_fraction, it)
-
-
-def _point_to_plane_step(
-    y: np.ndarray, c: np.ndarray, n: np.ndarray, w: np.ndarray, with_scale: bool,
-    *, point_weight: float = 0.01,
-) -> Similarity:
-    """One linearised step minimising Σ w[(n·(y' − c))² + λ‖y' − c‖²] over a small similarity.
-
-    ``y' = y + ω × (y − ȳ) + σ (y − ȳ) + τ`` about the weighted centroid ``ȳ``; the
-    point-to-point term (λ = ``point_weight``) keeps tangential sliding and scale determined
-    on nearly flat patches.
-    """
-    wn = w / w.sum()
-    centre = wn @ y
-    yc = y - centre
-    r_plane = np.einsum("ij,ij->i", y - c, n)
-    cols = 7 if with_scale else 6
-    # Plane rows: d/dω = (yc × n), d/dτ = n, d/dσ = n·yc.
-    a_plane = np.zeros((len(y), cols))
-    a_plane[:, :3] = np.cross(yc, n)
-    a_plane[:, 3:6] = n
-    if with_scale:
-        a_plane[:, 6] = np.einsum("ij,ij->i", n, yc)
-    # Point rows for each axis k: d/dω = e_k × ... = -[yc]_× row k, d/dτ = e_k, d/dσ = yc_k.
-    skew = np.zeros((len(y), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2] = yc[:, 2], -yc[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = -yc[:, 2], yc[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = yc[:, 1], -yc[:, 0]
-    a_point = np.zeros((len(y), 3, cols))
-    a_point[:, :, :3] = skew
-    a_point[:, :, 3:6] = np.eye(3)
-    if with_scale:
-        a_point[:, :, 6] = yc
-    r_point = (y - c).reshape(-1)
-    sw = np.sqrt(wn)
-    lam = np.sqrt(point_weight)
-    a_point = (a_point * (lam * sw)[:, None, None]).reshape(-1, cols)
-    a = np.concatenate([a_plane * sw[:, None], a_point])
-    b = -np.concatenate([r_plane * sw, r_point * np.repeat(lam * sw, 3)])
-    x, *_ = np.linalg.lstsq(a, b, rcond=None)
-    rot = Rotation.from_rotvec(x[:3]).as_matrix()
-    scale = float(np.exp(x[6])) if with_scale else 1.0
-    # y' = s R (y − ȳ) + ȳ + τ
-    return Similarity(scale, rot, centre + x[3:6] - scale * (rot @ centre))

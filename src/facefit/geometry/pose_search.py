@@ -16,7 +16,7 @@ from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.icp import IcpResult
 from facefit.geometry.pointcloud import principal_axes
 from facefit.geometry.scan import Scan
-from facefit.geometry.transforms import Similarity
+from facefit.geometry.transforms import Similarity, increment_plane_rows, similarity_increment
 
 __all__ = ["DistanceField", "refine_with_shape", "rotation_grid", "search_hypotheses"]
 
@@ -65,7 +65,7 @@ def refine_with_shape(
         n = normal[inl]
         yi = y[inl]
         ybar = yi.mean(0)
-        a_pose = np.concatenate([np.cross(yi - ybar, n), n], axis=1)  # (P, 6)
+        a_pose = increment_plane_rows(yi - ybar, n, with_scale=False)  # (P, 6)
         rb = np.einsum("ij,pjk->pik", transform.rotation, basis[inl])  # d y / d c
         a_shape = np.einsum("pi,pik->pk", n, rb)  # (P, K)
         r = np.einsum("pi,pi->p", n, yi - surface[inl])
@@ -76,9 +76,7 @@ def refine_with_shape(
         lhs[6:, 6:] += np.eye(k)
         rhs[6:] -= coeff
         step = np.linalg.solve(lhs + 1e-9 * np.eye(6 + k), rhs)
-        rot = Rotation.from_rotvec(step[:3]).as_matrix()
-        delta = Similarity(1.0, rot, ybar + step[3:6] - rot @ ybar)
-        transform = delta.compose(transform)
+        transform = similarity_increment(step[:6], ybar).compose(transform)
         coeff = coeff + step[6:]
         # Converged: the pose moves points by well under a micrometre per step.
         if np.linalg.norm(step[:3]) < 5e-6 and np.linalg.norm(step[3:6]) < 5e-4:

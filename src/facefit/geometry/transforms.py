@@ -1,4 +1,5 @@
-"""Similarity transforms ``x ↦ s·R·x + t`` and their least-squares estimation (Umeyama)."""
+"""Similarity transforms ``x ↦ s·R·x + t``, their least-squares estimation (Umeyama), and
+the one linearised small-similarity Gauss–Newton step every pose update uses."""
 
 from __future__ import annotations
 
@@ -10,7 +11,14 @@ from scipy.spatial.transform import Rotation
 from facefit.errors import InvalidInputError
 from facefit.geometry._arrays import as_points
 
-__all__ = ["Similarity", "umeyama"]
+__all__ = [
+    "Similarity",
+    "increment_jacobian",
+    "increment_plane_rows",
+    "point_to_plane_step",
+    "similarity_increment",
+    "umeyama",
+]
 
 
 @dataclass(frozen=True)
@@ -206,3 +214,136 @@ def umeyama(
         scale = 1.0
     translation = my - scale * (rotation @ mx)
     return Similarity(scale, rotation, translation)
+
+
+# ------------------------------------------------------------ the small-similarity step
+# Every Gauss–Newton pose update in facefit (ICP, the joint pose + shape refinement of the
+# automatic alignment, the frame fit and the joint personalisation step) linearises the
+# same small motion about a centre c,
+#     U(y) = e^σ R(ω) (y − c) + c + τ ≈ y + ω × (y − c) + σ (y − c) + τ,
+# in the unknowns (ω, τ[, σ]), and applies the solved step as the exact similarity
+# :func:`similarity_increment`. The columns and rows below are its Jacobian.
+
+
+def increment_jacobian(points: np.ndarray, centre: np.ndarray, *,
+                       with_scale: bool) -> np.ndarray:
+    """Jacobian of the small motion ``U`` at ``(ω, τ, σ) = 0`` for each point.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Points ``y`` (the frame ``U`` acts in).
+    centre : (3,) float
+        Centre ``c`` of the motion.
+    with_scale : bool
+        Include the scale column ``σ``.
+
+    Returns
+    -------
+    (N, 3, q) float64
+        ``q = 7`` with scale, else 6. Columns: rotation ``ω`` (``∂/∂ω (ω × v) = −[v]×``),
+        translation ``τ`` (the identity) and scale ``σ`` (``v``), where ``v = y − c``.
+    """
+    v = points - centre
+    q = 7 if with_scale else 6
+    out = np.zeros((len(points), 3, q))
+    # e_j × v for the unit axes e_j
+    out[:, 0, 1], out[:, 0, 2] = v[:, 2], -v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = -v[:, 2], v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = v[:, 1], -v[:, 0]
+    out[:, [0, 1, 2], [3, 4, 5]] = 1.0
+    if with_scale:
+        out[:, :, 6] = v
+    return out
+
+
+def increment_plane_rows(offsets: np.ndarray, normals: np.ndarray, *,
+                         with_scale: bool) -> np.ndarray:
+    """Point-to-plane rows ``nᵀ ∂U/∂(ω, τ[, σ])`` at 0: ``[v × n, n, n·v]``.
+
+    Parameters
+    ----------
+    offsets : (N, 3) float
+        ``v = y − c``: the points relative to the centre of the motion.
+    normals : (N, 3) float
+        Plane normals ``n``.
+    with_scale : bool
+        Include the scale column.
+
+    Returns
+    -------
+    (N, q) float64
+        ``q = 7`` with scale, else 6.
+    """
+    columns = [np.cross(offsets, normals), normals]
+    if with_scale:
+        columns.append(np.einsum("ij,ij->i", normals, offsets)[:, None])
+    return np.concatenate(columns, axis=1)
+
+
+def similarity_increment(step: np.ndarray, centre: np.ndarray) -> Similarity:
+    """The similarity ``y ↦ e^σ R(ω)(y − c) + c + τ`` of a solved step.
+
+    Parameters
+    ----------
+    step : (6,) or (7,) float
+        ``(ω, τ)`` or ``(ω, τ, σ)``: rotation vector (rad), translation, log scale.
+    centre : (3,) float
+        Centre ``c`` the step was linearised about.
+
+    Returns
+    -------
+    Similarity
+        In the frame of ``centre``; compose it after the current pose.
+    """
+    rotation = Rotation.from_rotvec(step[:3]).as_matrix()
+    scale = float(np.exp(step[6])) if len(step) > 6 else 1.0   # 1 + σ to first order, > 0
+    return Similarity(scale, rotation, centre + step[3:6] - scale * (rotation @ centre))
+
+
+def point_to_plane_step(
+    points: np.ndarray, targets: np.ndarray, normals: np.ndarray, weights: np.ndarray, *,
+    with_scale: bool, point_weight: float = 0.01,
+) -> Similarity:
+    """One linearised step minimising ``Σ w[(n·(U(y) − t))² + λ‖U(y) − t‖²]`` over a small
+    similarity ``U`` about the weighted centroid ``ȳ`` of the points.
+
+    The point-to-point term (``λ = point_weight``) keeps tangential sliding and scale
+    determined on nearly flat patches.
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        Points ``y`` to move.
+    targets : (P, 3) float
+        Their matched surface points ``t``.
+    normals : (P, 3) float
+        Unit surface normals ``n`` at the targets.
+    weights : (P,) float
+        Non-negative weights, not all zero.
+    with_scale : bool
+        Solve for the scale too.
+    point_weight : float
+        ``λ``.
+
+    Returns
+    -------
+    Similarity
+        ``U``, in the frame of ``points``.
+    """
+    y, c, n, w = points, targets, normals, weights
+    wn = w / w.sum()
+    centre = wn @ y
+    yc = y - centre
+    r_plane = np.einsum("ij,ij->i", y - c, n)
+    cols = 7 if with_scale else 6
+    a_plane = increment_plane_rows(yc, n, with_scale=with_scale)
+    a_point = increment_jacobian(y, centre, with_scale=with_scale)
+    r_point = (y - c).reshape(-1)
+    sw = np.sqrt(wn)
+    lam = np.sqrt(point_weight)
+    a_point = (a_point * (lam * sw)[:, None, None]).reshape(-1, cols)
+    a = np.concatenate([a_plane * sw[:, None], a_point])
+    b = -np.concatenate([r_plane * sw, r_point * np.repeat(lam * sw, 3)])
+    x, *_ = np.linalg.lstsq(a, b, rcond=None)
+    return similarity_increment(x, centre)

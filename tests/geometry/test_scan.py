@@ -11,7 +11,14 @@ from _geometry_helpers import sampled_cap
 
 from facefit.errors import FileFormatError, InvalidInputError
 from facefit.geometry.pointcloud import estimate_point_normals
-from facefit.geometry.scan import Scan, infer_units, load_scan
+from facefit.geometry.scan import (
+    CLOUD_SUFFIXES,
+    MESH_SUFFIXES,
+    SCAN_SUFFIXES,
+    Scan,
+    infer_units,
+    load_scan,
+)
 
 
 def head_mesh(radius_mm: float = 90.0) -> trimesh.Trimesh:
@@ -226,3 +233,15 @@ def test_a_cloud_scan_computes_normals_on_first_use_and_pickles():
                  neighbourhoods=cloud)
     assert moved.own_neighbourhoods() is None
     assert Scan(vertices=points, faces=scan.faces, normals=normals).boundary_vertices.size == 0
+
+
+def test_scan_suffixes_are_what_load_scan_reads_but_txt(tmp_path):
+    # folders are searched for SCAN_SUFFIXES: every type load_scan reads, except .txt
+    # (landmark files, <scan>.lmk68.txt, share it); one list, so the two cannot drift
+    assert len(set(SCAN_SUFFIXES)) == len(SCAN_SUFFIXES)
+    assert set(SCAN_SUFFIXES) == (MESH_SUFFIXES | CLOUD_SUFFIXES) - {".txt"}
+    points = np.random.default_rng(7).normal(size=(50, 3)) * np.array([60.0, 80.0, 20.0])
+    np.savetxt(tmp_path / "cloud.pts", points)
+    scan = load_scan(tmp_path / "cloud.pts", units="mm")
+    assert scan.is_point_cloud
+    np.testing.assert_allclose(scan.vertices, points, atol=1e-12)

@@ -42,6 +42,34 @@ def refine_with_shape(
     ``c``: the modes are σ-scaled) and minimises
     ``Σ w (n·(T(x + B c) − y))² / noise² + ‖c‖²``. The pose stays rigid: both frames are in mm
     and a free scale would trade off against the modes (mode 0 is mostly size).
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        Model sample points ``x`` (model frame, mm).
+    basis : (P, 3, K) float
+        Their shape modes ``B`` (mm per unit, standard-normal coefficients).
+    tree : ClosestPoints
+        Index of the scan.
+    icp : IcpResult
+        The ICP result to start from (model → scan); its scale is dropped.
+    weights : (P,) float
+        Positive per-point weights.
+    normals : (P, 3) float
+        Unit normals of the points (model frame), for the compatibility test (60°).
+    trim : float
+        Fraction of the valid matches kept, the closest.
+    rounds : int
+        Gauss-Newton iterations, in tens.
+    noise_mm : float
+        Residual noise weighing the data against the prior.
+
+    Returns
+    -------
+    result : IcpResult
+        Rigid model → scan transform with the rms and inlier fraction of its last matches.
+    coefficients : (K,) float64
+        The fitted mode coefficients ``c``.
     """
     k = basis.shape[2]
     coeff = np.zeros(k)
@@ -100,9 +128,20 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
 
 
 def rotation_grid(forward: np.ndarray, n_dirs: int, n_rolls: int) -> np.ndarray:
-    """(n_dirs · n_rolls, 3, 3) rotations taking ``forward`` to directions over the sphere,
-    each with ``n_rolls`` rolls about that direction: a cover of SO(3) at roughly
-    ``sqrt(4π/n_dirs)`` and ``360°/n_rolls`` resolution.
+    """Rotations taking ``forward`` to directions over the sphere, each with ``n_rolls``
+    rolls about that direction: a cover of SO(3) at roughly ``sqrt(4π/n_dirs)`` and
+    ``360°/n_rolls`` resolution.
+
+    Parameters
+    ----------
+    forward : (3,) float
+        Unit vector.
+    n_dirs, n_rolls : int
+        Directions (a Fibonacci sphere) and rolls about each.
+
+    Returns
+    -------
+    (n_dirs · n_rolls, 3, 3) float64
     """
     dirs = _fibonacci_sphere(n_dirs)
     rolls = Rotation.from_rotvec(
@@ -113,7 +152,19 @@ def rotation_grid(forward: np.ndarray, n_dirs: int, n_rolls: int) -> np.ndarray:
 
 
 class DistanceField:
-    """Truncated unsigned distance to the scan's vertices on a voxel grid (coarse search)."""
+    """Unsigned distance to a point set on a voxel grid (the coarse search's score).
+
+    Parameters
+    ----------
+    points : (S, 3) float
+        The scan's points (mm).
+    voxel : float
+        Voxel side (mm), raised so that no side has more than ``max_cells`` voxels.
+    pad : float
+        Margin (mm) around the points' bounding box.
+    max_cells : int
+        Most voxels along one side.
+    """
 
     def __init__(self, points: np.ndarray, *, voxel: float, pad: float, max_cells: int = 200):
         from scipy.ndimage import distance_transform_edt
@@ -129,6 +180,8 @@ class DistanceField:
         self.lo, self.voxel, self.shape = lo, voxel, shape
 
     def lookup(self, points: np.ndarray, far: float) -> np.ndarray:
+        """Distances ``(...)`` at ``points`` ``(..., 3)``: that of the voxel each falls in,
+        ``far`` outside the grid."""
         cells = ((points - self.lo.astype(points.dtype)) / self.voxel).astype(np.int32)
         cells[points < self.lo.astype(points.dtype)] = -1  # truncation rounds -0.5 up to 0
         inside = np.all((cells >= 0) & (cells < self.shape), axis=-1)
@@ -159,9 +212,29 @@ def search_hypotheses(
     around that is scored by the truncated
     distance of ``m_pts`` to the scan, looked up in a voxel distance field, all vectorised.
 
+    Parameters
+    ----------
+    m_pts : (P, 3) float
+        Model points scored (model frame, mm).
+    m_normals : (M, 3) float
+        Unit normals of the model region (any sample of it), whose weighted mean is its
+        forward direction.
+    m_w : (M,) float
+        Their weights.
+    scan : Scan
+    keep : int
+        Hypotheses returned, each more than 20° of rotation from the others.
+    n_dirs, n_rolls : int
+        The rotation grid (:func:`rotation_grid`).
+    step_mm : float
+        Spacing of the translation grid across the forward direction (half along it).
+    truncation_mm : float
+        Distance at which a point's score saturates.
+
     Returns
     -------
     hypotheses : list of Similarity
+        Model → scan, unit scale, best first.
     n_tried : int
         Rotations × translations scored.
     """

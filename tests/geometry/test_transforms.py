@@ -7,7 +7,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from facefit.errors import InvalidInputError
-from facefit.geometry.transforms import Similarity, umeyama
+from facefit.geometry.transforms import (
+    Similarity,
+    increment_jacobian,
+    increment_plane_rows,
+    point_to_plane_step,
+    similarity_increment,
+    umeyama,
+)
 
 
 def random_similarity(rng: np.random.Generator) -> Similarity:
@@ -80,3 +87,41 @@ def test_umeyama_bad_input():
         umeyama(np.zeros((5, 3)), np.zeros((4, 3)))
     with pytest.raises(InvalidInputError):
         umeyama(np.ones((5, 3)), np.ones((5, 3)))  # zero spread: scale undefined
+
+
+def test_small_similarity_step_jacobian_is_the_derivative_of_the_increment():
+    rng = np.random.default_rng(11)
+    points = rng.normal(0, 80, (40, 3))  # mm, head-sized
+    centre = rng.normal(0, 20, 3)
+    normals = rng.normal(size=(40, 3))
+    jac = increment_jacobian(points, centre, with_scale=True)
+    eps = 1e-6
+    for j in range(7):
+        step = np.zeros(7)
+        step[j] = eps
+        moved = (similarity_increment(step, centre).apply(points)
+                 - similarity_increment(-step, centre).apply(points)) / (2 * eps)
+        # central differences: O(eps²) truncation, ~1e-16 · 100 mm / eps rounding
+        np.testing.assert_allclose(moved, jac[:, :, j], atol=1e-6)
+    rows = increment_plane_rows(points - centre, normals, with_scale=True)
+    np.testing.assert_allclose(rows, np.einsum("pi,pij->pj", normals, jac), atol=1e-12)
+    assert increment_jacobian(points, centre, with_scale=False).shape == (40, 3, 6)
+    assert similarity_increment(np.zeros(6), centre).scale == 1.0
+
+
+def test_point_to_plane_step_recovers_a_small_motion_of_a_plane_free_cloud():
+    # targets: the points moved by a small similarity; point-to-plane + point-to-point
+    # rows then vanish at it, so one linearised step lands within second order of it
+    rng = np.random.default_rng(12)
+    points = rng.normal(0, 50, (300, 3))
+    normals = rng.normal(size=(300, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    truth = similarity_increment(np.array([0.01, -0.02, 0.015, 0.5, -0.3, 0.2, 0.01]),
+                                 points.mean(0))
+    targets = truth.apply(points)
+    step = point_to_plane_step(points, targets, normals, np.ones(300), with_scale=True)
+    # second order in a 0.02 rad, 1 % motion of 50 mm points: well under 0.1 mm
+    assert np.abs(step.apply(points) - targets).max() < 0.1
+    again = point_to_plane_step(step.apply(points), targets, normals, np.ones(300),
+                                with_scale=True)
+    assert np.abs(again.compose(step).apply(points) - targets).max() < 1e-4

@@ -77,16 +77,17 @@ def sequential(people: list[Person], out: Path, options: dict):
 
 
 def batch(people: list[Person], out: Path, workers: int, options: dict):
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     rows = personalize_many(people, out, workers=workers, **options)
     wall = time.perf_counter() - started
+    client_cpu = time.process_time() - cpu
     failed = [r for r in rows if r["status"] != "done"]
     if failed:
         raise SystemExit(f"batch failed: {failed}")
     peaks: dict[str, float] = {}
     for row in rows:
         peaks[row["worker"]] = max(peaks.get(row["worker"], 0.0), row["peak_rss_mb"])
-    return wall, rows, peaks
+    return wall, rows, peaks, client_cpu
 
 
 def main() -> None:
@@ -117,7 +118,8 @@ def main() -> None:
         results = {}
         for workers in (1, 2):
             print(f"personalize_many, {workers} worker(s): {load()}")
-            wall, rows, peaks = batch(people, work / f"dask{workers}", workers, options)
+            wall, rows, peaks, client_cpu = batch(people, work / f"dask{workers}", workers,
+                                                  options)
             times = [r["seconds"] for r in rows]
             cpu = sum(r["cpu_seconds"] for r in rows)
             results[workers] = wall
@@ -125,9 +127,14 @@ def main() -> None:
                   f"{min(times):.1f}-{max(times):.1f} s (mean {sum(times) / len(times):.1f}); "
                   f"peak RSS per worker {', '.join(f'{v:.0f}' for v in peaks.values())} MB; "
                   f"CPU {cpu / len(people):.1f} s per person, {cpu / wall:.2f} of {workers} "
-                  f"cores busy; {load()}")
-        size = sum(f.stat().st_size for f in (work / "dask2").rglob("*") if f.is_file())
-        print(f"output: {size / 1e6 / len(people):.1f} MB per person")
+                  f"cores busy; this process (client, scheduler, nannies, index) "
+                  f"{client_cpu:.1f} s CPU; {load()}")
+        files = [f.stat() for f in (work / "dask2").rglob("*") if f.is_file()]
+        size = sum(f.st_size for f in files)
+        disk = sum({(f.st_dev, f.st_ino): f.st_size for f in files}.values())
+        print(f"output: {size / 1e6 / len(people):.1f} MB per person folder, "
+              f"{disk / 1e6 / len(people):.1f} MB per person on disk (hard links counted "
+              "once: one plotly.min.js for the batch)")
         for workers, wall in results.items():
             print(f"{workers} worker(s) / sequential throughput: {seq_wall / wall:.2f}x")
         ratio = seq_wall / results[2]

@@ -29,13 +29,15 @@ if os.environ.get("FACEFIT_REQUIRE_BATCH"):
 else:
     pytest.importorskip("distributed", reason="facefit[batch] (dask[distributed]) not installed")
 
-from facefit._atomic import TEMP_TAG
+from facefit._atomic import MANIFEST, TEMP_TAG, read_manifest
 from facefit.batch import (
+    SHARED_FILES,
     Person,
     finished_report,
     local_cluster,
     personalize_many,
     read_batch_manifest,
+    share_identical_files,
 )
 
 FAST = {"pass1_iterations": 2, "unanchored_iterations": 2, "pass2_iterations": 1,
@@ -114,6 +116,24 @@ def test_batch_completes_and_records_the_failing_person(first_batch):
         assert f'href="{name}/report.html"' in index
         assert f'src="thumbnails/{name}.png"' in index
     assert 'href="bad/report.html"' not in index
+
+
+def test_people_share_one_copy_of_plotly_js(first_batch):
+    """Every person folder has its own plotly.min.js, the bytes personalize writes, as hard
+    links to one copy in OUT/.facefit-shared (listed in OUT's manifest)."""
+    from plotly.offline import get_plotlyjs
+
+    _, out, _ = first_batch
+    files = [out / name / "plotly.min.js" for name in PEOPLE]
+    (copy,) = (out / SHARED_FILES).iterdir()
+    assert copy.name.startswith("plotly.min-") and copy.suffix == ".js"
+    for file in files:
+        assert file.read_bytes() == get_plotlyjs().encode("utf-8")
+        assert os.path.samefile(file, copy)
+        assert "plotly.min.js" in read_manifest(file.parent)["files"]
+    assert copy.stat().st_nlink == 1 + len(files)
+    listed = read_manifest(out)
+    assert f"{SHARED_FILES}/{copy.name}" in listed["files"] and SHARED_FILES in listed["dirs"]
 
 
 def test_rerun_skips_finished_people_without_a_cluster(first_batch, shared_data, tmp_path):
@@ -197,6 +217,43 @@ def test_no_retries_records_the_lost_worker(shared_data, client, tmp_path):
     assert not (out / "d021").exists() and leftovers(out) == []
 
 
+def _person_folder(folder: Path, js: bytes) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "plotly.min.js").write_bytes(js)
+    (folder / "report.json").write_text("{}")
+    return folder
+
+
+def test_share_identical_files_links_and_falls_back_to_copies(tmp_path, monkeypatch):
+    js = b"/* plotly */" * 1000
+    shared = tmp_path / SHARED_FILES
+    a, b, c = (_person_folder(tmp_path / n, js) for n in "abc")
+    names = share_identical_files(a, shared)
+    assert names == share_identical_files(b, shared) and len(names) == 1
+    assert os.path.samefile(a / "plotly.min.js", b / "plotly.min.js")
+    assert (shared / names[0]).stat().st_nlink == 3
+    assert [p.name for p in shared.iterdir()] == names  # no temporary left
+    # another plotly version: its own copy, never mixed up with the first
+    other = _person_folder(tmp_path / "d", js + b"2")
+    assert share_identical_files(other, shared) != names
+    assert (other / "plotly.min.js").read_bytes() == js + b"2"
+    # replacing one person's file (as facefit personalize -o rewriting the folder does,
+    # by a rename) leaves the others' bytes alone
+    (a / "new.js").write_bytes(b"changed")
+    os.replace(a / "new.js", a / "plotly.min.js")
+    assert (b / "plotly.min.js").read_bytes() == js
+    # no hard links on this file system: the file stays a copy of its own, same bytes
+
+    def no_links(*args, **kwargs):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_links)
+    assert share_identical_files(c, shared) == []
+    assert (c / "plotly.min.js").read_bytes() == js
+    assert (c / "plotly.min.js").stat().st_nlink == 1
+    assert sorted(p.name for p in c.iterdir()) == ["plotly.min.js", "report.json"]
+
+
 def _arrays(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as data:
         return {k: data[k] for k in data.files}
@@ -236,6 +293,9 @@ def test_cli_batch_writes_what_personalize_writes(shared_data, tmp_path):
     a, b = tmp_path / "batch" / "p011", tmp_path / "single"
     files = sorted(p.relative_to(a).as_posix() for p in a.rglob("*"))
     assert files == sorted(p.relative_to(b).as_posix() for p in b.rglob("*"))
+    assert MANIFEST in files
+    for name in ("plotly.min.js", MANIFEST):  # (report.html holds the timings)
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
     for name in ("personalized.npz", "identity.npz"):
         x, y = _arrays(a / name), _arrays(b / name)
         assert x.keys() == y.keys()

@@ -245,3 +245,34 @@ def test_scan_suffixes_are_what_load_scan_reads_but_txt(tmp_path):
     scan = load_scan(tmp_path / "cloud.pts", units="mm")
     assert scan.is_point_cloud
     np.testing.assert_allclose(scan.vertices, points, atol=1e-12)
+
+
+def _outward_fraction(scan, members: np.ndarray) -> float:
+    """Fraction of a piece's triangles whose normal points away from the piece's centroid."""
+    tri = scan.vertices[scan.faces]
+    keep = members[scan.faces[:, 0]]
+    normal = np.cross(tri[keep, 1] - tri[keep, 0], tri[keep, 2] - tri[keep, 0])
+    centre = scan.vertices[members].mean(axis=0)
+    return float(np.mean(np.einsum("ij,ij->i", normal, tri[keep].mean(axis=1) - centre) > 0))
+
+
+def test_a_large_flat_piece_does_not_turn_the_face_inside_out():
+    # An outward-wound face cap (70 mm) beside a 600 mm table wound towards the cap: about
+    # the whole mesh's centroid the table's flux outweighs the face's, which flipped every
+    # triangle (the face inside out, then aligned back to front). Each piece now decides its
+    # own winding; the table, flat, follows the whole mesh. And the cap, 9 % of the table's
+    # area, is kept: 10k triangles are no speck.
+    cap = trimesh.creation.icosphere(subdivisions=5, radius=70.0)
+    cap = cap.submesh([np.flatnonzero(cap.triangles_center[:, 2] > 0)], append=True)
+    table = np.array([[-300, -150, -300], [300, -150, -300], [300, -150, 300], [-300, -150, 300]],
+                     float)
+    table_faces = np.array([[0, 1, 2], [0, 2, 3]]) + len(cap.vertices)   # normals along +y
+    vertices = np.vstack([cap.vertices, table])
+    faces = np.vstack([cap.faces, table_faces])
+    scan = Scan.from_arrays(vertices, faces, units="mm")
+    assert scan.n_vertices == len(vertices)
+    on_cap = np.arange(scan.n_vertices) < len(cap.vertices)
+    assert _outward_fraction(scan, on_cap) > 0.99
+    # the cap alone, wound inwards, is still flipped
+    inward = Scan.from_arrays(cap.vertices, cap.faces[:, ::-1], units="mm")
+    assert _outward_fraction(inward, np.ones(inward.n_vertices, bool)) > 0.99

@@ -11,6 +11,8 @@ over the faces; none validates its input (callers hold checked arrays, see
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 __all__ = [
     "boundary_edges",
@@ -180,3 +182,23 @@ def smallest_eigenvectors(matrices: np.ndarray) -> np.ndarray:
     if degenerate.any():  # repeated smallest eigenvalue (a line or a point): fall back
         out[degenerate] = np.linalg.eigh(a[degenerate])[1][:, :, 0]
     return out
+
+
+def connected_pieces(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Pieces of a mesh connected through shared triangle vertices.
+
+    Parameters
+    ----------
+    faces : (F, 3) int
+    n_vertices : int
+
+    Returns
+    -------
+    n_pieces : int
+    labels : (n_vertices,) int
+        The piece of every vertex (a vertex in no triangle is a piece of its own).
+    """
+    rows = np.repeat(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(len(rows)), (rows, np.asarray(faces).reshape(-1))),
+                              shape=(len(faces), n_vertices))
+    return connected_components(incidence.T @ incidence, directed=False)

@@ -18,12 +18,11 @@ from os import PathLike
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from facefit.errors import FileFormatError, InvalidInputError
 from facefit.geometry.mesh import (
     boundary_vertex_mask,
+    connected_pieces,
     face_cross_products,
     triangle_areas,
     vertex_normals,
@@ -55,6 +54,9 @@ MAX_ABS_COORDINATE = 1e7
 KEEP_COMPONENT_FRACTION = 0.1
 #: ... or at least this fraction when it lies inside the largest piece's bounding box.
 KEEP_INSIDE_FRACTION = 5e-4
+#: ... or at least this many triangles, whatever its area: a face beside a backdrop or a
+#: table many times its size is no speck (a face at 5 mm edges has ~2,500 triangles).
+KEEP_COMPONENT_TRIANGLES = 2000
 MESH_SUFFIXES = {".ply", ".obj", ".stl", ".off", ".glb", ".gltf"}
 CLOUD_SUFFIXES = {".xyz", ".pts", ".txt"}
 #: What a folder of scans or frames is searched for: every file type :func:`load_scan` reads
@@ -391,11 +393,7 @@ def _keep_main_components(
     v: np.ndarray, f: np.ndarray, where: str
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = len(v)
-    rows = np.repeat(np.arange(len(f)), 3)
-    incidence = sp.csr_matrix((np.ones(len(rows)), (rows, f.reshape(-1))), shape=(len(f), n))
-    # Vertices connected through shared triangles: components of the vertex graph.
-    adjacency = incidence.T @ incidence
-    n_comp, labels = connected_components(adjacency, directed=False)
+    n_comp, labels = connected_pieces(f, n)
     used = np.zeros(n, dtype=bool)
     used[f.reshape(-1)] = True
     area = triangle_areas(v, f)
@@ -407,10 +405,12 @@ def _keep_main_components(
     ) / np.maximum(np.bincount(labels, minlength=n_comp), 1)[:, None]
     inside = np.all((comp_centre >= lo) & (comp_centre <= hi), axis=1)
     # Large pieces are kept anywhere (e.g. a separately meshed torso); small ones only when
-    # they sit inside the main piece's box (eyeballs, teeth) and are not scanner specks.
+    # they sit inside the main piece's box (eyeballs, teeth) and are not scanner specks;
+    # a finely meshed piece is never a speck.
+    comp_triangles = np.bincount(labels[f[:, 0]], minlength=n_comp)
     keep_comp = (comp_area >= KEEP_COMPONENT_FRACTION * comp_area.max()) | (
         inside & (comp_area >= KEEP_INSIDE_FRACTION * comp_area.max())
-    )
+    ) | (comp_triangles >= KEEP_COMPONENT_TRIANGLES)
     keep_v = used & keep_comp[labels]
     n_unused = int((~used).sum())
     dropped_comp = int(np.count_nonzero((comp_area > 0) & ~keep_comp))
@@ -430,20 +430,46 @@ def _keep_main_components(
     return v[keep_v], remap[f[keep_f]], np.flatnonzero(keep_v).astype(np.int64)
 
 
+#: A piece decides its own winding when its normals' flux about its own centroid is at
+#: least this fraction of the largest it could be (area × mean radius); a flat or nearly
+#: flat piece (a table, a wall) cannot tell in from out and follows the whole mesh.
+OWN_WINDING_FLUX = 0.05
+
+
 def _orient_outwards(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
-    """Flip all triangles when the area-weighted normals point towards the centroid.
+    """Flip the triangles of each piece whose area-weighted normals point towards its centroid.
 
     Scanner meshes are consistently wound but not always outwards; an open face surface or a
     closed head both have their outward normals pointing away from the centroid on average.
+    Each connected piece is judged about its own centroid, so that a large flat piece beside
+    the face (a table, a backdrop), whose flux about the whole mesh's centroid can outweigh
+    the face's, does not turn the face inside out; a piece too flat to tell follows the
+    whole mesh.
     """
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     cross = face_cross_products(v, f)
-    centre = v.mean(0)
-    flux = float(np.einsum("ij,ij->", cross, (a + b + c) / 3.0 - centre))
-    if flux < 0:
-        log.info("%s: triangles were wound inwards; flipped them", where)
-        return f[:, ::-1].copy()
-    return f
+    centres = v[f].mean(axis=1)                                  # (F, 3)
+    whole = float(np.einsum("ij,ij->", cross, centres - v.mean(0)))
+    n_pieces, labels = connected_pieces(f, len(v))
+    piece = labels[f[:, 0]]                                      # (F,)
+    area = np.linalg.norm(cross, axis=1)
+    piece_area = np.bincount(piece, weights=area, minlength=n_pieces)
+    piece_centre = np.stack([np.bincount(piece, weights=area * centres[:, k],
+                                         minlength=n_pieces) for k in range(3)], axis=1)
+    piece_centre /= np.maximum(piece_area, 1e-300)[:, None]
+    offset = centres - piece_centre[piece]
+    flux = np.bincount(piece, weights=np.einsum("ij,ij->i", cross, offset), minlength=n_pieces)
+    reach = np.bincount(piece, weights=area * np.linalg.norm(offset, axis=1),
+                        minlength=n_pieces)
+    decided = np.abs(flux) >= OWN_WINDING_FLUX * np.maximum(reach, 1e-300)
+    flip = np.where(decided, flux < 0, whole < 0)                # (n_pieces,)
+    if not flip[piece].any():
+        return f
+    flipped = flip[piece]
+    log.info("%s: triangles were wound inwards; flipped them (%d of %d triangles)", where,
+             int(flipped.sum()), len(f))
+    out = f.copy()
+    out[flipped] = f[flipped][:, ::-1]
+    return out
 
 
 def _first_occurrence(rows: np.ndarray) -> np.ndarray:

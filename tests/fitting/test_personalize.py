@@ -361,7 +361,7 @@ def test_neutral_is_found_by_name_or_refused(model, person, tmp_path):
     paths = [write_ply(tmp_path / name, s.vertices, s.faces)
              for name, s in zip(["me_neutral.ply", "me_open.ply"], person["scans"][:2],
                                 strict=True)]
-    from facefit.fitting.personalize import _neutral_index
+    from facefit.fitting.inputs import neutral_index as _neutral_index
     scans = [facefit.geometry.scan.load_scan(p) for p in paths]
     names = [p.stem for p in paths]
     assert _neutral_index("auto", scans, names) == 0

@@ -6,8 +6,11 @@ import logging
 
 import numpy as np
 
+from facefit.fitting.correspondences import find_correspondences
+from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
 from facefit.geometry.alignment import align_automatically, align_from_landmarks
 from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
@@ -84,3 +87,61 @@ def automatic_pose(model: FaceModel, scan: Scan, index: ClosestPoints, name: str
                    with_scale: bool = True) -> Similarity:
     """The best model → scan similarity of :func:`automatic_poses`."""
     return automatic_poses(model, scan, index, name, with_scale=with_scale)[0]
+
+
+#: Iterations of the pose-and-expression fit that judges each automatic-alignment candidate.
+START_ITERATIONS = 10
+
+#: A scan whose pass-1 median distance exceeds this multiple of the others' is re-aligned.
+STRAGGLER_FACTOR = 1.4
+
+
+def judged_automatic_pose(model: FaceModel, item, settings: FrameSettings) -> Similarity:
+    """Pose of a scan without landmarks (``item``: anything with the ``scan``, its ``index``
+    and a ``name``): the alignment's candidates, judged by a fit of the model's pose and
+    expression to the scan (:func:`facefit.fitting.frame_fit.best_start`), rigid unless
+    ``settings.fit_scale``."""
+    starts = automatic_poses(model, item.scan, item.index, item.name,
+                             with_scale=settings.fit_scale)
+    return best_start(FrameFitter(model, settings), item.index, item.scan, starts,
+                      iterations=START_ITERATIONS).pose
+
+
+def realign_stragglers(model: FaceModel, states: list, identity: np.ndarray,
+                       candidates: np.ndarray, settings: FrameSettings, *,
+                       scale_freedom: float) -> bool:
+    """Re-align, with the person's fitted head, scans that fit far worse than the others.
+
+    One person's scans should all fit about equally well after pass 1; a scan whose median
+    distance is more than ``STRAGGLER_FACTOR`` times the others' was most likely aligned to
+    the wrong part of the head. Its automatic alignment is repeated against the fitted
+    identity, which resembles the scan far more than the mean did, and kept when it fits
+    better. Scans with landmarks are never re-aligned. ``states``: the pass's
+    :class:`facefit.fitting.passes.ScanState` s (their poses, expressions and scale bounds
+    are updated). Returns whether any pose changed.
+    """
+    # over all unmasked vertices, matched or not: a misaligned scan leaves many unmatched
+    medians = np.array([np.median(s.last.distance[candidates]) for s in states])  # finite
+    log.debug("pass-1 medians over all unmasked vertices: %s", np.round(medians, 2))
+    if len(states) < 2:
+        return False
+    typical = float(np.median(medians))
+    person = model.with_mean(model.mean, identity=identity)
+    changed = False
+    for state, median in zip(states, medians, strict=True):
+        if state.landmarks is not None or median <= STRAGGLER_FACTOR * typical:
+            continue
+        pose = judged_automatic_pose(person, state, settings)
+        m = person.instance()
+        corr = find_correspondences(m, vertex_normals(m, model.faces), pose, state.index,
+                                    candidates=candidates,
+                                    max_distance=5.0)
+        new_median = float(np.median(corr.distance[corr.weights > 0]))
+        log.info("%s: fit %.2f mm vs %.2f mm typical; re-aligned to the fitted head: %.2f mm",
+                 state.name, median, typical, new_median)
+        if new_median < median:
+            state.pose = pose
+            state.expression = model.expression_vector()
+            state.scale_bounds = (pose.scale / scale_freedom, pose.scale * scale_freedom)
+            changed = True
+    return changed

@@ -340,6 +340,30 @@ class PassFitter:
                 self.progress(label, it + 1, iterations)
         return identity, offsets
 
+    def residual_fields(self, identity: np.ndarray, offsets: np.ndarray, *,
+                        landmark_weight: float) -> np.ndarray:
+        """Per scan, what the fit still misses: ``(K, N)`` offsets (mm) along
+        :attr:`directions` that would fit that scan alone on top of the current fit
+        (``offsets``, ``(N,)``, included), under a smooth (quadratic Laplacian) prior.
+
+        Correspondences at the pass's final threshold, as its last iteration had them.
+        """
+        o = self.options
+        n = self.model.n_vertices
+        # the Charbonnier weight at zero detail: the quadratic, smoothest limit
+        omega = 0.5 * o.regularizer_weight * charbonnier_weights(np.zeros((n, 3)),
+                                                                 o.charbonnier_epsilon)
+        fields = []
+        for state in self.states:
+            samples = CoverageSamples.from_scan(state.scan, state.pose, self.coverage_box)
+            data = self.scan_data(state, samples, identity, self._offsets(offsets),
+                                  max_distance=o.max_distance[1],
+                                  landmark_weight=landmark_weight)
+            fields.append(normal_offset_step([data], self.operator, self.directions,
+                                             np.zeros(n), regularizer_weights=omega,
+                                             offset_weight=o.offset_weight))
+        return np.stack(fields)
+
     def _offsets(self, offsets: np.ndarray | None) -> np.ndarray | None:
         """``U*`` ``(N, 3)`` from the scalar offsets along :attr:`directions`."""
         return None if offsets is None else offsets[:, None] * self.directions

@@ -13,7 +13,9 @@ iteration refreshes the correspondences (model to scan as point-to-plane rows, p
 scan-to-model pull that closes gaps the model has, such as parted lips, and the landmark
 anchor) and takes the exact joint Gauss–Newton step of :mod:`facefit.fitting.joint` in the
 coefficients and every pose; pass 2 first solves ``U*`` on the same correspondences
-(:func:`facefit.fitting.joint.normal_offset_step`). The semantic priors are those of
+(:func:`facefit.fitting.joint.normal_offset_step`). After pass 2, what the fit still misses
+on each expression scan becomes the person's own correction of the units that scan used
+(:mod:`facefit.fitting.correctives`). The semantic priors are those of
 :mod:`facefit.fitting.priors`; the plausibility checks those of :mod:`facefit.fitting.checks`.
 """
 
@@ -31,9 +33,14 @@ from facefit._options import KeywordOptions
 from facefit._threads import single_threaded_blas
 from facefit.errors import InvalidInputError
 from facefit.fitting.checks import check_face_overlap, check_face_shape, fit_warnings
-from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS, find_correspondences
-from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
-from facefit.fitting.initialization import automatic_poses, landmark_pose
+from facefit.fitting.correctives import with_expression_correctives
+from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
+from facefit.fitting.frame_fit import FrameSettings
+from facefit.fitting.initialization import (
+    judged_automatic_pose,
+    landmark_pose,
+    realign_stragglers,
+)
 from facefit.fitting.inputs import (
     full_landmarks,
     in_scan_units,
@@ -59,11 +66,6 @@ log = logging.getLogger(__name__)
 #: How far the fit may move a scan's pose scale from its initial alignment (a factor).
 SCALE_FREEDOM = 1.25
 
-#: Iterations of the pose-and-expression fit that judges each automatic-alignment candidate.
-START_ITERATIONS = 10
-
-#: A scan whose pass-1 median distance exceeds this multiple of the others' is re-aligned.
-STRAGGLER_FACTOR = 1.4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,6 +141,11 @@ class PersonalizeOptions(KeywordOptions):
         Scale (mm) of the Cauchy weights ``1 / (1 + (d/c)²)`` on the plane pairs of pass 1,
         annealed from the first to the second value: a person's bumps and dents are detail
         for ``U*``, not evidence for the identity.
+    expression_correctives : bool
+        Give the personalised model the person's own expression shapes: what pass 2 still
+        misses on each expression scan is distributed onto the units that scan used
+        (:mod:`facefit.fitting.correctives`; linear models). The training scans' weights
+        stay as fitted.
     """
 
     pass1_iterations: int = 10
@@ -163,6 +170,7 @@ class PersonalizeOptions(KeywordOptions):
     fit_scale: bool = False
     pass2_identity: bool = False
     robust_scale: tuple[float, float] = (3.0, 0.5)
+    expression_correctives: bool = True
 
 
 @dataclasses.dataclass
@@ -260,53 +268,12 @@ class PersonalizationResult:
     neutral: int | None = None
 
 
-def _automatic_start(model: FaceModel, item, options: PersonalizeOptions) -> Similarity:
-    """Pose of a scan without landmarks (``item``: a :class:`ScanInput` or a
-    :class:`ScanState`): the alignment's candidates, judged by a fit of the model's pose and
-    expression to the scan (:func:`best_start`)."""
-    starts = automatic_poses(model, item.scan, item.index, item.name,
-                             with_scale=options.fit_scale)
-    fitter = FrameFitter(model, FrameSettings(
-        exclude_regions=options.exclude_regions, frozen_expressions=options.frozen_expressions,
-        expression_sparsity=options.expression_sparsity, fit_scale=options.fit_scale))
-    return best_start(fitter, item.index, item.scan, starts, iterations=START_ITERATIONS).pose
-
-
-def _realign_stragglers(model: FaceModel, states: list[ScanState], identity: np.ndarray,
-                        candidates: np.ndarray, options: PersonalizeOptions) -> bool:
-    """Re-align, with the person's fitted head, scans that fit far worse than the others.
-
-    One person's scans should all fit about equally well after pass 1; a scan whose median
-    distance is more than ``STRAGGLER_FACTOR`` times the others' was most likely aligned to
-    the wrong part of the head. Its automatic alignment is repeated against the fitted
-    identity, which resembles the scan far more than the mean did, and kept when it fits
-    better. Scans with landmarks are never re-aligned. Returns whether any pose changed.
-    """
-    # over all unmasked vertices, matched or not: a misaligned scan leaves many unmatched
-    medians = np.array([np.median(s.last.distance[candidates]) for s in states])  # finite
-    log.debug("pass-1 medians over all unmasked vertices: %s", np.round(medians, 2))
-    if len(states) < 2:
-        return False
-    typical = float(np.median(medians))
-    person = model.with_mean(model.mean, identity=identity)
-    changed = False
-    for state, median in zip(states, medians, strict=True):
-        if state.landmarks is not None or median <= STRAGGLER_FACTOR * typical:
-            continue
-        pose = _automatic_start(person, state, options)
-        m = person.instance()
-        corr = find_correspondences(m, vertex_normals(m, model.faces), pose, state.index,
-                                    candidates=candidates,
-                                    max_distance=5.0)
-        new_median = float(np.median(corr.distance[corr.weights > 0]))
-        log.info("%s: fit %.2f mm vs %.2f mm typical; re-aligned to the fitted head: %.2f mm",
-                 state.name, median, typical, new_median)
-        if new_median < median:
-            state.pose = pose
-            state.expression = model.expression_vector()
-            state.scale_bounds = (pose.scale / SCALE_FREEDOM, pose.scale * SCALE_FREEDOM)
-            changed = True
-    return changed
+def _frame_settings(options: PersonalizeOptions) -> FrameSettings:
+    """What the frame fit that judges alignment candidates takes of the options."""
+    return FrameSettings(exclude_regions=options.exclude_regions,
+                         frozen_expressions=options.frozen_expressions,
+                         expression_sparsity=options.expression_sparsity,
+                         fit_scale=options.fit_scale)
 
 
 def _check_overlap(model: FaceModel, fitter: PassFitter) -> None:
@@ -392,7 +359,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                 model, item.landmarks)
             state.pose = landmark_pose(model, item.landmarks, with_scale=opts.fit_scale)
         else:
-            state.pose = _automatic_start(model, item, opts)
+            state.pose = judged_automatic_pose(model, item, _frame_settings(opts))
         # the fit may correct the initial scale, not shrink the model onto a patch of the scan
         state.scale_bounds = (state.pose.scale / SCALE_FREEDOM, state.pose.scale * SCALE_FREEDOM)
         states.append(state)
@@ -409,7 +376,8 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     identity, _ = fitter.run(model.identity_vector(), None, iterations=n1,
                              landmark_schedule=landmark_schedule, label="pass 1")
-    if _realign_stragglers(model, states, identity, fitter.candidates, opts):
+    if realign_stragglers(model, states, identity, fitter.candidates,
+                          _frame_settings(opts), scale_freedom=SCALE_FREEDOM):
         identity, _ = fitter.run(identity, None, iterations=n1,
                                  landmark_schedule=landmark_schedule,
                                  label="pass 1 (realigned)")
@@ -435,6 +403,10 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                                            * opts.landmark_weight * opts.landmark_floor,
                                            label="pass 2")
     offsets = fitter2._offsets(normal_offsets)
+    if opts.expression_correctives:
+        fine = with_expression_correctives(
+            model, fine, fitter2, identity, normal_offsets, subdivide=opts.subdivide,
+            landmark_weight=resolution * opts.landmark_weight * opts.landmark_floor)
     timings["pass2"] = time.perf_counter() - t0
 
     personalized = fine.with_mean(fine.mean + offsets, identity=identity, metadata={

@@ -76,6 +76,17 @@ class LinearFaceModel(FaceModel):
         self.expression_vector(expression)
         return self.expression_basis
 
+    def with_expression_basis(self, expression_basis: np.ndarray) -> LinearFaceModel:
+        """A copy with another expression basis ``(N, 3, n_ex)`` (same names and priors),
+        e.g. the model's plus a person's corrections."""
+        basis = np.asarray(expression_basis, dtype=np.float64)
+        if basis.shape != self.expression_basis.shape:
+            raise InvalidInputError(f"expression basis must have shape "
+                                    f"{self.expression_basis.shape}, got {basis.shape}")
+        clone = self.with_mean(self.mean)
+        clone.expression_basis = np.ascontiguousarray(basis)
+        return clone
+
     def basis_arrays(self) -> dict[str, np.ndarray]:
         return {"identity_basis": self.identity_basis, "expression_basis": self.expression_basis}
 

@@ -1,0 +1,107 @@
+"""Personalised expression shapes: the ridge distribution of residuals onto units, and a
+person whose expressions differ from the model's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _fitting_helpers import EXPRESSIONS, POSES
+from _synthetic import face_model, person_detail, subdivide
+
+from facefit.fitting.correctives import expression_correctives, unit_support
+from facefit.fitting.personalize import personalize
+from facefit.fitting.tracking import track
+from facefit.geometry.mesh import vertex_normals
+from facefit.geometry.scan import Scan
+
+
+def test_one_scan_one_unit_takes_its_share_of_the_residual():
+    rng = np.random.default_rng(0)
+    residual = rng.normal(size=(1, 50, 3))
+    delta = expression_correctives(residual, np.array([[0.6, 0.0]]), ridge=0.1)
+    assert delta.shape == (50, 3, 2)
+    # ΔV = ψ r / (ψ² + λ): 0.6 / 0.46 of the residual; the unused unit keeps its shape
+    np.testing.assert_allclose(delta[..., 0], residual[0] * 0.6 / 0.46, rtol=1e-12)
+    np.testing.assert_array_equal(delta[..., 1], 0.0)
+
+
+def test_independent_scans_recover_the_true_corrections():
+    # Three scans, three units, weights of full rank: Ψ ΔV = R has one exact solution,
+    # which a vanishing ridge returns; every scan is then explained exactly.
+    rng = np.random.default_rng(1)
+    truth = rng.normal(size=(40, 3, 3))
+    psi = np.array([[0.8, 0.1, 0.0], [0.0, 0.7, 0.3], [0.2, 0.0, 0.9]])
+    residuals = np.einsum("kj,ncj->knc", psi, truth)
+    delta = expression_correctives(residuals, psi, ridge=1e-10)
+    np.testing.assert_allclose(delta, truth, atol=1e-6)
+    # with the default ridge the scans are explained in part, never overshot
+    partial = expression_correctives(residuals, psi)
+    explained = np.einsum("kj,ncj->knc", psi, partial)
+    ratio = np.sum(explained * residuals) / np.sum(residuals**2)
+    assert 0.5 < ratio < 1.0
+
+
+def test_bad_shapes_and_ridge_are_refused():
+    with pytest.raises(ValueError, match="same K"):
+        expression_correctives(np.zeros((2, 5, 3)), np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="ridge"):
+        expression_correctives(np.zeros((1, 5, 3)), np.zeros((1, 4)), ridge=0.0)
+
+
+def test_support_is_where_a_unit_moves_the_face():
+    basis = np.zeros((4, 3, 2))
+    basis[0, :, 0] = [1.0, 0, 0]
+    basis[1, :, 0] = [0, 0.005, 0]        # under 1 % of the unit's largest motion
+    basis[2, :, 1] = [0, 0, 0.5]
+    np.testing.assert_array_equal(unit_support(basis),
+                                  [[True, False], [False, False], [False, True], [False, False]])
+
+
+def test_a_person_who_smiles_differently_gets_their_own_expression_shapes():
+    # The person's units 0 and 1 move the face as the model's do plus up to 1.5 mm along the
+    # normals (inside each unit's own support); the scans show unit 0 at 0.7 (with unit 2)
+    # and unit 1 at 0.8 (with unit 3). The personalised model's shapes of those units come
+    # closer to the person's, and a held-out expression of the person is tracked closer to
+    # the truth. Two scans cannot tell which of their units a residual belongs to, so the
+    # gain is partial: measured, the shapes' RMS error 0.206 -> 0.185 and 0.201 -> 0.176 mm,
+    # the held-out vertex error 0.080 -> 0.067 mm.
+    model = face_model()
+    rng = np.random.default_rng(3)
+    theta = rng.normal(size=model.n_identity)
+    detail = person_detail(model, 1.0)
+    normals = vertex_normals(model.mean, model.faces)
+    support = unit_support(model.expression_basis)
+    own = model.expression_basis.copy()
+    for j, centre in ((0, [0.1, -0.5, 1.0]), (1, [-0.1, 0.55, 1.0])):
+        u = model.mean / np.linalg.norm(model.mean, axis=1, keepdims=True)
+        c = np.asarray(centre) / np.linalg.norm(centre)
+        bump = 1.5 * np.exp(-np.sum((u - c) ** 2, axis=1) / (2 * 0.15**2))
+        own[:, :, j] += (bump * support[:, j])[:, None] * normals
+    person = model.with_expression_basis(own)
+
+    def scan(psi, pose):
+        truth = person.instance(theta, psi) + detail
+        vertices, faces = subdivide(truth, model.faces)
+        return Scan.from_arrays(pose.apply(vertices), faces, units="mm"), truth
+
+    scans = [scan(psi, pose)[0] for psi, pose in zip(EXPRESSIONS, POSES, strict=True)]
+    landmarks = [pose.apply((person.instance(theta, psi) + detail)[model.landmarks["ibug68"]])
+                 for psi, pose in zip(EXPRESSIONS, POSES, strict=True)]
+    with_own = personalize(model, scans, landmarks, neutral=0)
+    without = personalize(model, scans, landmarks, neutral=0, expression_correctives=False)
+    n = model.n_vertices
+    for j in (0, 1):
+        target = own[support[:, j], :, j]
+        before = without.model.expression_basis[:n][support[:, j], :, j] - target
+        after = with_own.model.expression_basis[:n][support[:, j], :, j] - target
+        assert np.sqrt(np.mean(after**2)) < 0.95 * np.sqrt(np.mean(before**2))
+    # and only inside each unit's support
+    moved = np.linalg.norm(with_own.model.expression_basis[:n] - model.expression_basis, axis=1)
+    assert np.all(moved[~support] == 0.0)
+    held_out, truth = scan(np.array([0.5, 0.4, 0.0, 0.0]), POSES[0])
+    errors = []
+    for result in (without, with_own):
+        fit = track(result.model, [held_out]).frames[0]
+        errors.append(np.median(np.linalg.norm(fit.pose.apply(fit.vertices[:n])
+                                               - POSES[0].apply(truth), axis=1)))
+    assert errors[1] < 0.9 * errors[0]

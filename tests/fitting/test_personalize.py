@@ -23,7 +23,7 @@ from facefit.errors import FacefitError, FileFormatError, FittingError, InvalidI
 from facefit.fitting.metrics import distance_summary, points_to_surface
 from facefit.fitting.personalize import personalize
 from facefit.geometry.mesh import vertex_normals
-from facefit.geometry.scan import Scan
+from facefit.geometry.scan import Scan, load_scan
 from facefit.models import load_model
 from facefit.models.multilinear import hosvd_model
 
@@ -406,3 +406,22 @@ def test_scan_in_wrong_units_is_refused_naming_units_and_size(model, person, tmp
                      person["scans"][METRES].faces)
     with pytest.raises(FittingError, match=r"metres\.ply.*units 'mm'.*--units"):
         personalize(model, [path], units="mm", **FAST)
+
+
+def test_a_bench_scan_as_a_point_cloud_fits_as_the_mesh_does(shared_data):
+    # A real-sized scan (skin only, the neck below the chin, holes, noise) given as its bare
+    # vertices. Measured on dperson021_0's neutral with its landmarks: the mesh 0.36 / 1.3 mm
+    # (vertex median / p95 against the exact truth); the cloud 0.45 / 1.7 mm, where with the
+    # scan-to-model term comparing normals up to sign it was 1.2 / 7.2 mm (the neck's points
+    # pulled the model's chin down).
+    person = shared_data / "bench_default" / "dperson021_0"
+    mesh = load_scan(person / "neutral.ply")
+    cloud = Scan.from_arrays(mesh.vertices, units="mm")
+    result = personalize(load_model("default"), [cloud], [person / "neutral.lmk68.txt"],
+                         neutral=None)
+    truth = np.load(person / "neutral.truth.npz")
+    fit = result.fits[0]
+    error = np.linalg.norm(fit.pose.apply(fit.personalized_vertices[: len(truth["vertices"])])
+                           - truth["vertices"], axis=1)[truth["face"]]
+    assert np.median(error) < 0.6
+    assert np.percentile(error, 95) < 2.5

@@ -264,7 +264,11 @@ class PassFitter:
                 self.coverage_index.moved(m), state.pose, samples,
                 weight=o.coverage_weight * samples.area / self.vertex_area,
                 max_distance=corr.threshold, max_angle_deg=o.max_angle_deg,
-                unsigned_normals=state.scan.is_point_cloud)
+                # signed even for a point cloud (whose normals face away from its centre):
+                # compared up to sign, the neck's points below a cloud's chin pulled the
+                # model's chin down by 5+ mm (dperson021_0 as .xyz: vertex p95 7.2 mm;
+                # signed 1.7 mm, as the mesh)
+                unsigned_normals=False)
             plane_weights, plane_normals, plane_points = _merge_planes(
                 plane_weights, plane_normals, plane_points, cover.weights, cover.normals,
                 cover.targets)

@@ -110,23 +110,43 @@ class JointPriors:
 
 
 def _rows_along(jacobians: Jacobians, rows: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """``nᵢᵀ [J_θ | J_ψ]ᵢ`` ``(M, n_id + n_ex)`` at fitted-mesh vertices ``rows`` ``(M,)``
-    for normals ``(M, 3)``."""
-    per = jacobians.fitted_coordinates
-    out = normals[:, 0, None].astype(np.float32) * per[0][rows]
-    out += normals[:, 1, None].astype(np.float32) * per[1][rows]
-    out += normals[:, 2, None].astype(np.float32) * per[2][rows]
-    return out
+    """``nᵢᵀ [J_θ | J_ψ]ᵢ`` ``(M, n_id + n_ex)`` float32 at fitted-mesh vertices ``rows``
+    ``(M,)`` for (not necessarily unit) normals ``(M, 3)``."""
+    block = np.take(jacobians.fitted_coordinates, rows, axis=0)          # (M, 3, K)
+    return np.matmul(normals.astype(np.float32)[:, None, :], block)[:, 0]
+
+
+def _gram_of_rows(rows: np.ndarray) -> np.ndarray:
+    """``RᵀR`` ``(K, K)`` float64 of float32 rows ``R`` ``(M, K)`` (one symmetric rank-M
+    update, half the products of a general matrix product)."""
+    from scipy.linalg.blas import ssyrk
+
+    upper = ssyrk(1.0, rows.T, trans=0).astype(np.float64)   # rows.T is Fortran-ordered
+    return np.triu(upper) + np.triu(upper, 1).T
+
+
+def _pose_rows(points: np.ndarray, centre: np.ndarray, normals: np.ndarray, *,
+               with_scale: bool) -> np.ndarray:
+    """``nᵢᵀ J_p,i`` ``(M, q)``: the plane rows of the small motion about ``centre`` at
+    ``points`` ``(M, 3)`` for normals ``(M, 3)``, without the ``(M, 3, q)`` Jacobian: with
+    ``v = y − c``, ``nᵀ(ω × v) = ω · (v × n)``, then ``n`` (translation) and ``nᵀv`` (scale)."""
+    v = points - centre
+    parts = [np.cross(v, normals), normals]
+    if with_scale:
+        parts.append(np.einsum("ij,ij->i", v, normals)[:, None])
+    return np.concatenate(parts, axis=1)
 
 
 def _pull_back(jacobians: Jacobians, field: np.ndarray) -> np.ndarray:
-    """``[J_θ | J_ψ]ᵀ f`` ``(n_id + n_ex, q)`` for a fitted-mesh field ``f`` ``(N, 3, q)``."""
+    """``[J_θ | J_ψ]ᵀ f`` ``(n_id + n_ex, q)`` for a fitted-mesh field ``f`` ``(N, 3, q)``;
+    only the Jacobians' vertices the field reaches are read (point pairs are few)."""
     n, q = field.shape[0], field.shape[2]
     flat = field.reshape(n, 3 * q)
     if jacobians.lift is not None:
         flat = jacobians.lift.T @ flat
+    used = np.flatnonzero(np.any(flat != 0, axis=1))
     basis = jacobians.basis
-    return basis.reshape(-1, basis.shape[2]).T @ flat.reshape(-1, q)
+    return basis[used].reshape(-1, basis.shape[2]).T @ flat[used].reshape(-1, q)
 
 
 @dataclasses.dataclass
@@ -175,26 +195,30 @@ def joint_hessian(scans: list[ScanData], priors: JointPriors) -> np.ndarray:
         hessian[:n_id, ex[k]] += cross
         hessian[ex[k], :n_id] += cross.T
         hessian[ex[k], ex[k]] += jac.gram(metric, 1, 1)
-        # point targets' pose columns
-        columns = increment_jacobian(s.instance, s.centre, with_scale=priors.with_scale)
-        weighted = s.point_weights[:, None, None] * columns
-        coupling = _pull_back(jac, weighted)                     # (n_id + n_ex, q)
+        # point targets' pose columns (point pairs are few: landmarks, cloud vertices)
+        points = np.flatnonzero(s.point_weights > 0)
+        columns = increment_jacobian(s.instance[points], s.centre,
+                                     with_scale=priors.with_scale)
+        weighted = s.point_weights[points, None, None] * columns
+        field = np.zeros((len(s.instance), 3, q))
+        field[points] = weighted
+        coupling = _pull_back(jac, field)                         # (n_id + n_ex, q)
         pp = np.einsum("ncq,ncr->qr", columns, weighted)
-        # plane pairs: one row each
+        # plane pairs: one row each, whitened by sqrt(b) so the block is one rank-M update
         rows = np.flatnonzero(s.plane_weights > 0)
         if len(rows):
-            b = s.plane_weights[rows]
-            n = s.plane_normals[rows]
-            coefficient_rows = _rows_along(jac, rows, n)        # (M, n_id + n_ex) float32
-            pose_rows = np.einsum("mc,mcq->mq", n, columns[rows])
-            weighted_rows = b[:, None].astype(np.float32) * coefficient_rows
-            block = (coefficient_rows.T @ weighted_rows).astype(np.float64)
+            root = np.sqrt(s.plane_weights[rows])
+            n = s.plane_normals[rows] * root[:, None]
+            coefficient_rows = _rows_along(jac, rows, n)         # (M, n_id + n_ex) float32
+            pose_rows = _pose_rows(s.instance[rows], s.centre, n,
+                                   with_scale=priors.with_scale)  # (M, q)
+            block = _gram_of_rows(coefficient_rows)
             hessian[:n_id, :n_id] += block[:n_id, :n_id]
             hessian[:n_id, ex[k]] += block[:n_id, n_id:]
             hessian[ex[k], :n_id] += block[n_id:, :n_id]
             hessian[ex[k], ex[k]] += block[n_id:, n_id:]
-            coupling = coupling + weighted_rows.T.astype(np.float64) @ pose_rows
-            pp = pp + pose_rows.T @ (b[:, None] * pose_rows)
+            coupling = coupling + (pose_rows.T @ coefficient_rows.astype(np.float64)).T
+            pp = pp + pose_rows.T @ pose_rows
         hessian[:n_id, pose[k]] = coupling[:n_id]
         hessian[pose[k], :n_id] = coupling[:n_id].T
         hessian[ex[k], pose[k]] = coupling[n_id:]

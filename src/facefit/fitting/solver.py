@@ -3,15 +3,18 @@
 :class:`Jacobians` holds ``J_θ``, ``J_ψ`` of one instance, possibly formed on a coarse mesh
 and lifted onto a subdivided one; :class:`CoefficientBounds` the Gaussian precisions and box
 bounds of the coefficients; :func:`factor_spd` factors the sparse ``N × N`` system of the
-offsets ``U*``. The steps themselves are :mod:`facefit.fitting.joint` (personalisation) and
-:mod:`facefit.fitting.frame_fit` (one frame); their small dense bounded solves are
-:mod:`facefit.fitting.bounded_qp`.
+offsets ``U*`` (CHOLMOD, its symbolic analysis reused). The steps themselves are
+:mod:`facefit.fitting.joint` (personalisation) and :mod:`facefit.fitting.frame_fit` (one
+frame); their small dense bounded solves are :mod:`facefit.fitting.bounded_qp`.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import hashlib
+import threading
 
 import numpy as np
 import scipy.sparse as sp
@@ -90,12 +93,23 @@ class Jacobians:
 
     def gram(self, metric: sp.csr_matrix, left: int, right: int) -> np.ndarray:
         """``J_leftᵀ (M ⊗ I₃) J_right`` ``(k_l, k_r)`` float64 for a metric on the
-        Jacobians' mesh (``left``/``right``: 0 identity, 1 expression)."""
-        a, b = self.single[left], self.single[right]
+        Jacobians' mesh (``left``/``right``: 0 identity, 1 expression).
+
+        Only the vertices the metric touches are read: a metric of point pairs (landmarks)
+        has a few dozen, and skipping the rest gives the same sums.
+        """
+        metric = sp.csr_matrix(metric)
         n = self.identity.shape[0]
-        # the metric acts on each coordinate alike: one sparse product on (n, 3 k) columns
-        weighted = metric.astype(np.float32) @ b.reshape(n, -1)
-        return (a.T @ weighted.reshape(3 * n, -1)).astype(np.float64)
+        kl, kr = self.single[left].shape[1], self.single[right].shape[1]
+        used = np.flatnonzero(np.diff(metric.indptr) > 0)
+        a = self.single[left].reshape(n, 3 * kl)
+        b = self.single[right].reshape(n, 3 * kr)
+        if len(used) < n:
+            metric = metric[used][:, used]
+            a, b = a[used], b[used]
+        # the metric acts on each coordinate alike: one sparse product on (u, 3 k) columns
+        weighted = metric.astype(np.float32) @ b
+        return (a.reshape(-1, kl).T @ weighted.reshape(-1, kr)).astype(np.float64)
 
     @functools.cached_property
     def basis(self) -> np.ndarray:
@@ -103,13 +117,15 @@ class Jacobians:
         return np.concatenate([self.identity, self.expression], axis=2)
 
     @functools.cached_property
-    def fitted_coordinates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """float32 ``[J_θ | J_ψ]`` rows of each coordinate, ``(N, n_id + n_ex)`` each, on
-        the fitted mesh (lifted), for per-vertex rows such as point-to-plane residuals."""
-        rows = [np.ascontiguousarray(self.basis[:, c, :], dtype=np.float32) for c in range(3)]
-        if self.lift is not None:
-            rows = [np.asarray(self.lift @ r, dtype=np.float32) for r in rows]
-        return tuple(rows)
+    def fitted_coordinates(self) -> np.ndarray:
+        """float32 ``[J_θ | J_ψ]`` ``(N, 3, n_id + n_ex)`` on the fitted mesh (lifted), for
+        per-vertex rows such as point-to-plane residuals (a vertex's three coordinate rows
+        side by side, so gathering rows reads one block per vertex)."""
+        if self.lift is None:
+            return self.basis.astype(np.float32)
+        k = self.basis.shape[2]
+        coarse = self.basis.reshape(len(self.basis), 3 * k).astype(np.float32)
+        return np.asarray(self.lift @ coarse, dtype=np.float32).reshape(-1, 3, k)
 
     @functools.cached_property
     def basis_gram(self) -> np.ndarray:
@@ -160,20 +176,94 @@ class CoefficientBounds:
 
 
 
-def factor_spd(matrix: sp.spmatrix):
-    """Sparse Cholesky solve function of an SPD matrix (cholespy, i.e. CHOLMOD)."""
-    import cholespy
+class _Analyses(threading.local):
+    """Per thread, CHOLMOD's symbolic analyses of the last few sparsity patterns (a pass
+    refactors one pattern every iteration: only the numeric factorisation is repeated)."""
 
-    matrix = sp.csr_matrix(matrix)
-    matrix.sort_indices()
-    solver = cholespy.CholeskySolverD(matrix.shape[0], matrix.indptr.astype(np.int32),
-                                      matrix.indices.astype(np.int32),
-                                      matrix.data.astype(np.float64), cholespy.MatrixType.CSR)
+    def __init__(self) -> None:
+        self.entries: collections.OrderedDict = collections.OrderedDict()
+
+
+_ANALYSES = _Analyses()
+_MAX_ANALYSES = 4
+
+
+@functools.cache
+def _cholmod_blas():
+    """threadpoolctl's handle on the BLAS CHOLMOD (cvxopt) loaded, to hold it at one
+    thread as :func:`facefit._threads.single_threaded_blas` does the others (it is loaded
+    inside such a block, after the limit was set)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController().select(user_api="blas")
+
+
+def _lower_columns(matrix: sp.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(indptr, indices, data)`` of the lower triangle of a symmetric matrix, by columns:
+    the upper triangle of its rows (``Aᵀ = A``)."""
+    rows = sp.csr_matrix(matrix)
+    rows.sum_duplicates()   # canonical: sorted, no duplicates
+    n = rows.shape[0]
+    row_of = np.repeat(np.arange(n), np.diff(rows.indptr))
+    keep = rows.indices >= row_of
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(row_of[keep], minlength=n))])
+    return (indptr.astype(np.int64), rows.indices[keep].astype(np.int64),
+            rows.data[keep].astype(np.float64))
+
+
+def factor_spd(matrix: sp.spmatrix):
+    """Sparse Cholesky solve function of an SPD matrix ``(N, N)`` (CHOLMOD, supernodal).
+
+    The symbolic analysis (fill-reducing ordering, elimination tree, supernodes) depends
+    only on the sparsity pattern; it is kept for the last few patterns, so a pass that
+    refactors the same ``U*`` system every iteration pays for it once. Returns
+    ``solve(rhs)`` for ``rhs`` ``(N,)`` or ``(N, k)``.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When the matrix is not positive definite.
+    """
+    from cvxopt import cholmod, spmatrix
+    from cvxopt import matrix as dense
+
+    n = matrix.shape[0]
+    indptr, indices, values = _lower_columns(matrix)
+    key = (n, hashlib.sha1(indptr.tobytes() + indices.tobytes()).digest())
+    entries = _ANALYSES.entries
+    blas = _cholmod_blas()
+    if key not in entries:
+        columns = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
+        pattern = spmatrix(dense(values), dense(indices), dense(columns), (n, n), "d")
+        with blas.limit(limits=1):
+            entries[key] = [pattern, cholmod.symbolic(pattern, uplo="L"), None]
+        while len(entries) > _MAX_ANALYSES:
+            entries.popitem(last=False)
+    entries.move_to_end(key)
+    entry = entries[key]
+    token = object()
+
+    def factorise() -> None:
+        entry[0].V = dense(values)   # same pattern, same (column-major) order
+        try:
+            with blas.limit(limits=1):
+                cholmod.numeric(entry[0], entry[1])
+        except ArithmeticError as error:
+            raise np.linalg.LinAlgError(f"matrix is not positive definite (column "
+                                        f"{error.args[0]})") from None
+        entry[2] = token
+
+    factorise()
 
     def solve(rhs: np.ndarray) -> np.ndarray:
-        rhs = np.ascontiguousarray(rhs, dtype=np.float64)
-        out = np.zeros_like(rhs)
-        solver.solve(rhs, out)
-        return out
+        b = np.asarray(rhs, dtype=np.float64)
+        if b.shape[0] != n:
+            raise ValueError(f"rhs has {b.shape[0]} rows, the matrix {n}")
+        x = dense(np.asfortranarray(b.reshape(n, -1)))
+        if entry[2] is not token:   # a later matrix of this pattern was factored since
+            factorise()
+        with blas.limit(limits=1):
+            cholmod.solve(entry[1], x)
+        return np.array(x).reshape(b.shape)
 
     return solve

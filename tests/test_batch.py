@@ -98,6 +98,7 @@ def test_batch_completes_and_records_the_failing_person(first_batch):
         assert [Path(s["path"]).name for s in report["scans"]] == ["neutral.ply",
                                                                     PEOPLE[name][1][1] + ".ply"]
         assert (out / "thumbnails" / f"{name}.png").stat().st_size > 1000
+        assert f"thumbnails/{name}.png" in read_manifest(out)["files"]  # (by the worker)
     bad = by_name["bad"]
     assert bad["status"] == "failed" and "broken.ply" in bad["error"]
     assert "truncated" in bad["error"]

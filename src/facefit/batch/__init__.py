@@ -1,11 +1,12 @@
 """Personalise many people at once on Dask distributed, resumably (``facefit batch``).
 
 One task per person runs :func:`facefit.personalize` on a Dask worker and writes
-``OUT/<person>/`` with :func:`facefit.output.personalization.write_personalization`, exactly as
-``facefit personalize -o OUT/<person>`` does (:mod:`facefit.batch.worker`). The client
-keeps ``OUT/batch.json``, ``OUT/batch.csv`` (one row per person: status, error, time,
-headline metrics) and ``OUT/index.html`` (every report with a thumbnail, from
-``OUT/thumbnails/``) up to date as people finish (:mod:`facefit.batch.index`).
+``OUT/<person>/`` with :func:`facefit.output.personalization.write_personalization`,
+exactly as ``facefit personalize -o OUT/<person>`` does, and the person's thumbnail
+``OUT/thumbnails/<person>.png`` (:mod:`facefit.batch.worker`). The client keeps
+``OUT/batch.json``, ``OUT/batch.csv`` (one row per person: status, error, time, headline
+metrics) and ``OUT/index.html`` (every report with its thumbnail) up to date as people
+finish (:mod:`facefit.batch.index`); it reads no person's report but ``report.json``.
 
 The manifest is either a CSV with the columns of :data:`MANIFEST_COLUMNS` (one row per
 scan; relative paths are relative to the CSV's folder) or a folder of person folders,

@@ -140,10 +140,15 @@ class BatchFolder:
         _write_manifest(self.out, sorted(self.files), sorted(self.dirs))
 
     def thumbnail(self, name: str) -> None:
+        """Make ``thumbnails/<name>.png`` here from the person's report."""
         target = self.out / THUMBNAILS / f"{name}.png"
         if write_thumbnail(self.out / name / "report.html", target):
-            self.thumbnails.add(name)
-            self.record(files=[f"{THUMBNAILS}/{name}.png"], dirs=[THUMBNAILS])
+            self.add_thumbnail(name)
+
+    def add_thumbnail(self, name: str) -> None:
+        """Record ``thumbnails/<name>.png`` (written by a worker) and show it."""
+        self.thumbnails.add(name)
+        self.record(files=[f"{THUMBNAILS}/{name}.png"], dirs=[THUMBNAILS])
 
     def write(self, rows: list[dict], *, finished: bool) -> None:
         data = dict(self.header, counts=status_counts(rows), finished=finished,

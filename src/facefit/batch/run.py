@@ -298,8 +298,9 @@ def _run(client, todo: list[Person], rows: dict, folder: BatchFolder, table,
         key = f"personalize-{person.name}-{tag}-{row['attempts']}"
         future = client.submit(personalize_person, person, str(out / person.name),
                                model=model, overwrite=overwrite, strict=strict,
-                               options=options, shared=str(out / SHARED_FILES), key=key,
-                               pure=False)
+                               options=options, shared=str(out / SHARED_FILES),
+                               thumbnail=str(out / THUMBNAILS / f"{person.name}.png"),
+                               key=key, pure=False)
         futures[future] = person
 
     def running() -> int:
@@ -339,7 +340,10 @@ def _run(client, todo: list[Person], rows: dict, folder: BatchFolder, table,
                     report = read_report(out / person.name)
                     if report is not None:
                         row.update(headline_metrics(report))
-                    folder.thumbnail(person.name)
+                    if outcome.get("thumbnail"):
+                        folder.add_thumbnail(person.name)
+                    else:  # the worker made none: try here
+                        folder.thumbnail(person.name)
                     log.info("%s: done in %.1f s", person.name, row["seconds"])
                 else:
                     log.warning("%s: failed (the error is in batch.csv)", person.name)
@@ -361,6 +365,7 @@ def _remove_temporaries(out: Path, people: list[Person]) -> None:
     temporary links a killed worker left in ``OUT/.facefit-shared``."""
     for person in people:
         remove_stale_temporaries(out / person.name)
+        remove_stale_temporaries(out / THUMBNAILS / f"{person.name}.png")
     for link in (out / SHARED_FILES).glob(f".*.{TEMP_TAG}*"):
         with contextlib.suppress(OSError):
             if link.is_file() and not link.is_symlink():

@@ -24,6 +24,7 @@ import uuid
 from pathlib import Path
 
 from facefit._atomic import TEMP_TAG, check_output_folder
+from facefit.batch.index import write_thumbnail
 from facefit.batch.manifest import Person
 from facefit.errors import FacefitError, FittingError
 
@@ -152,14 +153,17 @@ def peak_rss_mb() -> float:
 
 def personalize_person(person: Person, folder: str, *, model: str = "default",
                        overwrite: bool = False, strict: bool = False,
-                       options: dict | None = None, shared: str | None = None) -> dict:
+                       options: dict | None = None, shared: str | None = None,
+                       thumbnail: str | None = None) -> dict:
     """Personalise one person into ``folder`` as ``facefit personalize -o folder`` does.
 
     This is the task each Dask worker runs. Errors about the input (and any other
     exception) are returned, not raised, so they are recorded and not retried. ``strict``:
     a personalisation with warnings (implausible fits) fails and writes nothing.
     ``shared``: a folder where the files every person has alike are kept once
-    (:func:`share_identical_files`).
+    (:func:`share_identical_files`); ``thumbnail``: where to write the person's thumbnail
+    (:func:`facefit.batch.index.write_thumbnail`; on the worker, so that the client never
+    reads the reports).
 
     Returns
     -------
@@ -167,7 +171,7 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
         ``status`` ("done" or "failed"), ``error``, ``seconds`` (wall), ``cpu_seconds``
         (this process's CPU time meanwhile), ``peak_rss_mb`` (this worker process's peak so
         far), ``worker`` (host:pid), ``shared`` (the names in ``shared`` that files of
-        ``folder`` are linked to).
+        ``folder`` are linked to), ``thumbnail`` (whether it was written).
     """
     from threadpoolctl import threadpool_limits
 
@@ -179,7 +183,7 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
     _warn_about_malloc_settings()
     started, cpu = time.perf_counter(), time.process_time()
     options = dict(options or {})
-    status, error, linked = "done", "", []
+    status, error, linked, pictured = "done", "", [], False
     try:
         opts = PersonalizeOptions.from_kwargs(**options)
         target = check_output_folder(folder, marker="report.json", overwrite=overwrite)
@@ -196,6 +200,8 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
             write_personalization(result, target)
         if shared is not None:
             linked = share_identical_files(target, Path(shared))
+        if thumbnail is not None:
+            pictured = write_thumbnail(target / "report.html", Path(thumbnail))
     except FacefitError as exc:
         status, error = "failed", str(exc)
     except Exception as exc:  # a bug or a resource problem: recorded, the batch goes on
@@ -203,5 +209,6 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     return {"status": status, "error": error, "seconds": time.perf_counter() - started,
             "cpu_seconds": time.process_time() - cpu, "peak_rss_mb": peak_rss_mb(),
-            "worker": f"{socket.gethostname()}:{os.getpid()}", "shared": linked}
+            "worker": f"{socket.gethostname()}:{os.getpid()}", "shared": linked,
+            "thumbnail": pictured}
 

@@ -194,3 +194,24 @@ def test_cloud_index_computes_normals_only_for_the_points_it_returns():
         np.testing.assert_array_equal(getattr(got, key), value, err_msg=key)
     np.testing.assert_array_equal(lazy.normals, full.normals)
     np.testing.assert_array_equal(lazy.boundary_vertices, full.boundary_vertices)
+
+
+def test_queries_in_morton_order_answer_each_query_as_alone():
+    """Many queries are asked in Morton order (for the tree's cache) and put back: every
+    answer is the one the query gets in a batch too small to be sorted."""
+    from facefit.geometry.closest import MORTON_MIN_QUERIES, morton_order
+
+    v, f = with_hole(*noisy_sphere(3))
+    index = ClosestPoints(v, f)
+    rng = np.random.default_rng(4)
+    q = rng.normal(0, 60, (3 * MORTON_MIN_QUERIES, 3))
+    order = morton_order(q)
+    assert np.array_equal(np.sort(order), np.arange(len(q)))
+    whole = index.locate(q)
+    small = MORTON_MIN_QUERIES // 2
+    parts = [index.locate(q[i: i + small]) for i in range(0, len(q), small)]
+    for got, want in zip(whole, zip(*parts, strict=True), strict=True):
+        assert np.array_equal(got, np.concatenate(want))
+    # the order follows space: consecutive queries are far closer than random pairs
+    steps = np.linalg.norm(np.diff(q[order], axis=0), axis=1)
+    assert np.median(steps) < 0.5 * np.median(np.linalg.norm(np.diff(q, axis=0), axis=1))

@@ -40,8 +40,12 @@ def fit_to_scan_distances(scan_index: ClosestPoints, fit_vertices: np.ndarray,
     """
     out = np.full(len(fit_vertices), np.nan)
     ids = np.flatnonzero(fit_mask)
-    result = scan_index.query(fit_vertices[ids])
-    out[ids] = np.where(result.on_boundary, np.nan, result.distance)
+    if scan_index.is_point_cloud:
+        result = scan_index.query(fit_vertices[ids])
+        on_boundary, distance = result.on_boundary, result.distance
+    else:   # the surface alone: no nearest-vertex search
+        _, _, _, on_boundary, distance = scan_index.locate(fit_vertices[ids])
+    out[ids] = np.where(on_boundary, np.nan, distance)
     return out
 
 

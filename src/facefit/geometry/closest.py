@@ -177,6 +177,22 @@ class ClosestPoints:
         self._tree.init(v, f)
         self.face_normals = face_normals(v, f)
 
+    def _squared_distance(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """libigl's AABB query ``(squared distance (Q,), face (Q,), closest point (Q, 3))``,
+        asked in the Morton order of the queries: neighbouring queries walk the same
+        branches of the tree, which is what keeps them in cache (random-order queries,
+        such as scan samples, run about 3x faster so; the answers are the same)."""
+        if len(q) < MORTON_MIN_QUERIES:
+            return self._tree.squared_distance(self.vertices, self.faces, q)
+        order = morton_order(q)
+        sqd, fidx, closest = self._tree.squared_distance(
+            self.vertices, self.faces, np.ascontiguousarray(q[order]))
+        out_sqd = np.empty_like(sqd)
+        out_fidx = np.empty_like(fidx)
+        out_closest = np.empty_like(closest)
+        out_sqd[order], out_fidx[order], out_closest[order] = sqd, fidx, closest
+        return out_sqd, out_fidx, out_closest
+
     def moved(self, vertices: np.ndarray) -> ClosestPoints:
         """The same triangle mesh with its vertices at new positions ``(V, 3)`` (mm).
 
@@ -241,7 +257,7 @@ class ClosestPoints:
             r = self.query(points)
             return r.surface_point, r.normal, r.on_boundary, r.distance
         q = _as_queries(points)
-        sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
+        sqd, fidx, closest = self._squared_distance(q)
         fidx = np.asarray(fidx, dtype=np.int64)
         closest = np.asarray(closest, dtype=np.float64)
         return (
@@ -267,7 +283,7 @@ class ClosestPoints:
         if self._tree is None:
             raise InvalidInputError("locate() needs a triangle mesh, this index is a cloud")
         q = _as_queries(points)
-        sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
+        sqd, fidx, closest = self._squared_distance(q)
         fidx = np.asarray(fidx, dtype=np.int64)
         closest = np.asarray(closest, dtype=np.float64)
         tri = self.faces[fidx]
@@ -320,7 +336,7 @@ class ClosestPoints:
                 on_boundary=self._cloud_border(vidx),
                 distance=np.linalg.norm(q - tm, axis=1),
             )
-        sqd, fidx, closest = self._tree.squared_distance(self.vertices, self.faces, q)
+        sqd, fidx, closest = self._squared_distance(q)
         fidx = np.asarray(fidx, dtype=np.int64)
         closest = np.asarray(closest, dtype=np.float64)
         tri = self.faces[fidx]
@@ -372,6 +388,32 @@ def paper_distance(
     d_plane = np.einsum("ij,ij->i", q - result.plane_point, q - result.plane_point)
     use_plane = d_plane < d_vertex
     return np.where(use_plane, d_plane, d_vertex), use_plane
+
+
+#: Fewer queries than this are asked in their own order (sorting would cost more).
+MORTON_MIN_QUERIES = 1000
+
+
+def morton_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
+    """``(Q,)`` permutation that sorts ``points`` ``(Q, 3)`` along a Morton (Z-order) curve
+    over their bounding box, ``bits`` per axis: nearby points end up near in the order."""
+    lo = points.min(axis=0)
+    extent = np.maximum(points.max(axis=0) - lo, 1e-12)
+    cells = ((points - lo) / extent * (2**bits - 1)).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for axis in range(3):
+        spread = _spread_bits(cells[:, axis])
+        code |= spread << np.uint64(axis)
+    return np.argsort(code, kind="stable")
+
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """Insert two zero bits between the low 10 bits of each ``x`` (uint64)."""
+    x = x & np.uint64(0x3FF)
+    x = (x | (x << np.uint64(16))) & np.uint64(0x030000FF)
+    x = (x | (x << np.uint64(8))) & np.uint64(0x0300F00F)
+    x = (x | (x << np.uint64(4))) & np.uint64(0x030C30C3)
+    return (x | (x << np.uint64(2))) & np.uint64(0x09249249)
 
 
 def _unit(n: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ def _warn_about_malloc_settings() -> None:
     if os.environ.get("MALLOC_TRIM_THRESHOLD_"):
         log.warning("MALLOC_TRIM_THRESHOLD_=%s in this worker's environment (Dask's nanny "
                     "sets it by default): every large numpy temporary becomes a fresh mmap "
-                    "and each person costs ~15-20 %% more CPU; start the workers with "
+                    "and each person costs 15-40 %% more CPU; start the workers with "
                     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null "
                     "(README, 'Many people at once')",
                     os.environ["MALLOC_TRIM_THRESHOLD_"])

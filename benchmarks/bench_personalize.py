@@ -12,9 +12,14 @@ RMS ≤ 0.5 mm with landmarks and ≤ 0.6 mm without. Vertex correspondence, res
 weights against exact truth: ``bench_semantics.py``.
 
 Per run it also prints where the time went (``result.timings``: loading, alignment, pass 1,
-pass 2, metrics; plus writing the output folder, timed here) and the peak memory of the
-process during the run (``VmHWM`` from ``/proc/self/status``, reset before each run through
-``/proc/self/clear_refs``; ``ru_maxrss``, the peak since start, where that is unavailable).
+pass 2, metrics; plus writing the output folder, timed here), the time of the kinds of work
+across those stages (closest points: queries and index builds of
+:class:`facefit.geometry.closest.ClosestPoints`; factorisations: the sparse Cholesky of ``U*``
+and its solves; dense products: the joint step's Hessian and gradient, the bounded solves and
+the model instances; each timed exclusively, so nested work counts once) and the peak memory
+of the process during the run (``VmHWM`` from ``/proc/self/status``, reset before each run
+through ``/proc/self/clear_refs``; ``ru_maxrss``, the peak since start, where that is
+unavailable).
 
 Baseline, same run: ``trimesh.registration.nricp_amberg`` with its default step schedule fits
 the model's mean mesh (started at facefit's landmark alignment, with the 68 landmarks as its
@@ -25,6 +30,7 @@ scan; the ratio printed is facefit's time on all four scans over nricp's time on
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -48,6 +54,80 @@ BENCH = SHARED / "data" / "bench"
 MAX_RMS_MM = {True: 0.5, False: 0.6}   # with / without landmarks
 QUICK = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}
 NRICP_THRESHOLD_MM = 10.0
+
+
+class WorkTimer:
+    """Exclusive wall time per kind of work, by wrapping the functions that do it.
+
+    A wrapped call pauses the clock of the wrapped call it runs inside, so each second
+    counts for exactly one kind (the innermost).
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._stack: list[list] = []   # [kind, start]
+
+    def wrap(self, owner, name: str, kind: str) -> None:
+        """Replace ``owner.name`` by a timed version of it."""
+        setattr(owner, name, self.timed(getattr(owner, name), kind))
+
+    def timed(self, inner, kind: str):
+        """``inner`` with its calls timed as ``kind`` (and, for a factorisation, the
+        solve function it returns)."""
+        timer = self
+
+        @functools.wraps(inner)
+        def timed(*args, **kwargs):
+            now = time.perf_counter()
+            if timer._stack:
+                top = timer._stack[-1]
+                timer.seconds[top[0]] = timer.seconds.get(top[0], 0.0) + now - top[1]
+            timer._stack.append([kind, now])
+            timer.calls[kind] = timer.calls.get(kind, 0) + 1
+            try:
+                result = inner(*args, **kwargs)
+            finally:
+                now = time.perf_counter()
+                done = timer._stack.pop()
+                timer.seconds[kind] = timer.seconds.get(kind, 0.0) + now - done[1]
+                if timer._stack:
+                    timer._stack[-1][1] = now
+            if kind == "factorisations" and callable(result):
+                return timer.timed(result, kind)
+            return result
+
+        return timed
+
+    def reset(self) -> None:
+        self.seconds.clear()
+        self.calls.clear()
+
+    def summary(self) -> str:
+        return ", ".join(f"{k} {self.seconds.get(k, 0.0):.1f}" for k in WORK_KINDS)
+
+
+#: The kinds of work the split reports, besides the stages.
+WORK_KINDS = ("closest points", "factorisations", "dense products")
+
+
+def instrument() -> WorkTimer:
+    """Wrap the functions of each kind of work (see the module docstring)."""
+    import facefit.fitting.joint as joint
+    from facefit.fitting import frame_fit
+    from facefit.geometry.closest import ClosestPoints
+    from facefit.models.linear import LinearFaceModel
+
+    timer = WorkTimer()
+    for name in ("__init__", "moved", "locate", "query", "surface_query", "nearest_vertex"):
+        timer.wrap(ClosestPoints, name, "closest points")
+    timer.wrap(joint, "factor_spd", "factorisations")
+    for name in ("joint_hessian", "joint_gradient"):
+        timer.wrap(joint, name, "dense products")
+    for module in (joint, frame_fit):   # each imported the bounded solve by name
+        timer.wrap(module, "solve_bounded_quadratic", "dense products")
+    timer.wrap(LinearFaceModel, "instance", "dense products")
+    return timer
 
 
 def gt_errors(fit, vertices, faces, pose, gt_path: Path) -> np.ndarray:
@@ -76,15 +156,17 @@ def peak_memory_mib(reset: bool) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def run_person(model, person: Path, use_landmarks: bool, options: dict):
+def run_person(model, person: Path, use_landmarks: bool, options: dict, timer: WorkTimer):
     names = json.loads((person / "person.json").read_text())["train"]
     scans = [person / f"{n}.ply" for n in names]
     landmarks = [person / f"{n}.lmk68.txt" for n in names] if use_landmarks else None
     reset = _reset_peak_memory()
+    timer.reset()
     t = time.perf_counter()
     result = personalize(model, scans, landmarks, **options)
     seconds = time.perf_counter() - t
     peak = peak_memory_mib(reset)
+    work = timer.summary()
     with tempfile.TemporaryDirectory() as folder:
         t = time.perf_counter()
         write_personalization(result, Path(folder) / "out")
@@ -93,7 +175,8 @@ def run_person(model, person: Path, use_landmarks: bool, options: dict):
     split = ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())
     print(f"{person.name} ({'with' if use_landmarks else 'without'} landmarks): {seconds:.1f} s "
           f"[{split}; then writing {write_s:.1f} s, personalized.npz {size:.1f} MB]; peak "
-          f"memory {peak:.0f} MiB{'' if reset else ' (since start)'}", flush=True)
+          f"memory {peak:.0f} MiB{'' if reset else ' (since start)'}; of the {seconds:.1f} s: "
+          f"{work}", flush=True)
     rows = []
     for name, fit in zip(names, result.fits, strict=True):
         gt = person / f"{name}.gt_narrow.npy"
@@ -139,6 +222,7 @@ def main() -> None:
     persons = ([BENCH / p for p in args.persons] if args.persons
                else sorted(p for p in BENCH.iterdir() if (p / "person.json").is_file()))
     model = load_model(args.model)
+    timer = instrument()
     options = QUICK if args.quick else {}
     print(f"model {model.name}: {model.n_vertices} vertices, {model.n_identity} identity, "
           f"{model.n_expression} expression; options {options or 'defaults'}")
@@ -152,7 +236,7 @@ def main() -> None:
     passed = total = 0
     for person in persons:
         for use_landmarks in (True, False):
-            rows, seconds = run_person(model, person, use_landmarks, options)
+            rows, seconds = run_person(model, person, use_landmarks, options, timer)
             times[person.name, use_landmarks] = seconds
             for name, generic, personal, ok in rows:
                 passed += ok

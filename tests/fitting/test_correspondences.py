@@ -210,3 +210,26 @@ def test_coverage_drops_border_far_and_flipped_samples():
     pulled = cover.weights > 0
     np.testing.assert_allclose(cover.targets[pulled] - v[pulled], [[0, 0, 0.5]] * pulled.sum(),
                                atol=1e-9)
+
+
+def test_coverage_asks_no_sample_beyond_the_box_and_keeps_every_pull():
+    """Samples farther than max_distance from the triangles' bounding box are never asked;
+    the pulls are those of asking every sample and dropping the far ones."""
+    v, f = coverage_grid()
+    rng = np.random.default_rng(5)
+    near = rng.uniform([-2, -2, -3], [22, 22, 3], size=(300, 3))
+    far = rng.uniform([30, 30, 8], [40, 40, 20], size=(50, 3))   # > 5 mm from the box
+    samples = np.vstack([near, far])
+    index = ClosestPoints(v, f)
+    asked = []
+    locate = index.locate
+    index.locate = lambda q: asked.append(len(q)) or locate(q)
+    cover = find_coverage_targets(index, POSE, coverage_samples(samples), weight=0.7,
+                                  max_distance=5.0)
+    assert asked == [len(near)]
+    # reference: every sample queried, the distance test applied afterwards
+    face, bary, _, border, distance = ClosestPoints(v, f).locate(samples)
+    ok = ~border & (distance <= 5.0)          # the grid's normals all agree (+z)
+    assert cover.n_accepted == int(ok.sum())
+    expected = np.bincount(f[face[ok]].ravel(), (0.7 * bary[ok]).ravel(), minlength=len(v))
+    np.testing.assert_allclose(cover.weights, expected, rtol=1e-12)

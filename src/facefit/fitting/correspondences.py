@@ -305,8 +305,14 @@ def find_coverage_targets(index: ClosestPoints, pose: Similarity, samples: Cover
     """
     points, faces = index.vertices, index.faces
     queries = pose.inverse().apply(samples.points)
+    # samples farther from the triangles' bounding box than max_distance are farther from
+    # the triangles too: never accepted, so never asked (they are the slowest queries)
+    lo, hi = index.surface_bounds()
+    gap = np.maximum(np.maximum(lo - queries, queries - hi), 0.0)
+    near = np.einsum("ij,ij->i", gap, gap) <= (max_distance * (1.0 + 1e-9)) ** 2
+    queries = queries[near]
     face, bary, closest, on_border, distance = index.locate(queries)
-    sample_normals = samples.normals @ pose.rotation
+    sample_normals = samples.normals[near] @ pose.rotation
     cosine = np.einsum("ij,ij->i", index.face_normals[face], sample_normals)
     if unsigned_normals:
         sample_normals = sample_normals * np.where(cosine < 0, -1.0, 1.0)[:, None]

@@ -212,6 +212,17 @@ class ClosestPoints:
         return out
 
     @functools.cached_property
+    def _surface_vertex_ids(self) -> np.ndarray:
+        """Vertices the triangles use (topology only: shared by :meth:`moved` copies)."""
+        return np.unique(self.faces)
+
+    def surface_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Corners ``(3,), (3,)`` of the bounding box of the triangles (of the points for a
+        cloud): no surface point lies outside it."""
+        used = self.vertices if self.is_point_cloud else self.vertices[self._surface_vertex_ids]
+        return used.min(axis=0), used.max(axis=0)
+
+    @functools.cached_property
     def kdtree(self) -> cKDTree:
         """Nearest-vertex tree, built on first use (surface queries do not need it)."""
         return cKDTree(self.vertices)

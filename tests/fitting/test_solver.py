@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+import facefit.fitting.solver as solver
 from facefit.fitting.solver import Jacobians, factor_spd
+
+
+@pytest.fixture(params=["cholespy", "cvxopt"])
+def backend(request, monkeypatch):
+    """Each sparse Cholesky: cholespy (always installed) and cvxopt (facefit[cholmod])."""
+    if request.param == "cvxopt":
+        pytest.importorskip("cvxopt", reason="facefit[cholmod] is not installed")
+    monkeypatch.setattr(solver, "_has_cvxopt", lambda: request.param == "cvxopt")
+    return request.param
 
 
 def spd_matrix(n: int, seed: int) -> sp.csr_matrix:
@@ -16,7 +26,7 @@ def spd_matrix(n: int, seed: int) -> sp.csr_matrix:
     return (b.T @ b + sp.diags(rng.uniform(0.1, 1.0, n))).tocsr()
 
 
-def test_factor_spd_solves_to_rounding():
+def test_factor_spd_solves_to_rounding(backend):
     matrix = spd_matrix(300, 0)
     rhs = np.random.default_rng(1).normal(size=(300, 2))
     x = factor_spd(matrix)(rhs)
@@ -25,7 +35,7 @@ def test_factor_spd_solves_to_rounding():
     assert factor_spd(matrix)(rhs[:, 0]).shape == (300,)
 
 
-def test_reused_analysis_keeps_every_solve_its_own_matrix():
+def test_reused_analysis_keeps_every_solve_its_own_matrix(backend):
     """Two matrices of one pattern share the symbolic analysis; an earlier solve function
     still solves its own matrix after the other was factored."""
     first = spd_matrix(200, 2)
@@ -40,7 +50,7 @@ def test_reused_analysis_keeps_every_solve_its_own_matrix():
         assert np.linalg.norm(matrix @ solve(rhs) - rhs) <= 1e-12 * np.linalg.norm(rhs)
 
 
-def test_factor_spd_refuses_an_indefinite_matrix():
+def test_factor_spd_refuses_an_indefinite_matrix(backend):
     matrix = sp.diags([1.0, -1.0, 2.0]).tocsr()
     with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
         factor_spd(matrix)

@@ -212,18 +212,60 @@ def _lower_columns(matrix: sp.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def factor_spd(matrix: sp.spmatrix):
-    """Sparse Cholesky solve function of an SPD matrix ``(N, N)`` (CHOLMOD, supernodal).
+    """Sparse Cholesky solve function of an SPD matrix ``(N, N)`` (CHOLMOD).
 
-    The symbolic analysis (fill-reducing ordering, elimination tree, supernodes) depends
-    only on the sparsity pattern; it is kept for the last few patterns, so a pass that
-    refactors the same ``U*`` system every iteration pays for it once. Returns
-    ``solve(rhs)`` for ``rhs`` ``(N,)`` or ``(N, k)``.
+    With the optional ``cvxopt`` (``pip install facefit[cholmod]``; GPL-3, so facefit does
+    not require it) the supernodal factorisation keeps its symbolic analysis (fill-reducing
+    ordering, elimination tree, supernodes) for the last few sparsity patterns, so a pass
+    that refactors the same ``U*`` system every iteration pays for it once (0.2 s against
+    0.8–1.5 s a factorisation here); without it, cholespy (BSD) factors each matrix afresh.
+    The solutions agree to rounding. Returns ``solve(rhs)`` for ``rhs`` ``(N,)`` or
+    ``(N, k)``.
 
     Raises
     ------
     numpy.linalg.LinAlgError
         When the matrix is not positive definite.
     """
+    return (_factor_cholmod if _has_cvxopt() else _factor_cholespy)(matrix)
+
+
+@functools.cache
+def _has_cvxopt() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("cvxopt") is not None
+
+
+def _factor_cholespy(matrix: sp.spmatrix):
+    """:func:`factor_spd` by cholespy (a fresh analysis every call)."""
+    import cholespy
+
+    rows = sp.csr_matrix(matrix)
+    rows.sum_duplicates()
+    n = rows.shape[0]
+    try:
+        solver = cholespy.CholeskySolverD(n, rows.indptr.astype(np.int32),
+                                          rows.indices.astype(np.int32),
+                                          rows.data.astype(np.float64),
+                                          cholespy.MatrixType.CSR)
+    except ValueError as error:
+        raise np.linalg.LinAlgError(f"matrix is not positive definite ({error})") from None
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        b = np.asarray(rhs, dtype=np.float64)
+        if b.shape[0] != n:
+            raise ValueError(f"rhs has {b.shape[0]} rows, the matrix {n}")
+        x = np.ascontiguousarray(b.reshape(n, -1))
+        out = np.zeros_like(x)
+        solver.solve(x, out)
+        return out.reshape(b.shape)
+
+    return solve
+
+
+def _factor_cholmod(matrix: sp.spmatrix):
+    """:func:`factor_spd` by cvxopt's CHOLMOD, the symbolic analysis kept per pattern."""
     from cvxopt import cholmod, spmatrix
     from cvxopt import matrix as dense
 

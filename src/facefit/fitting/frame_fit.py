@@ -28,7 +28,6 @@ from facefit.fitting.priors import (
     expression_sparsity,
 )
 from facefit.geometry.closest import ClosestPoints
-from facefit.geometry.mesh import face_cross_products
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity, increment_plane_rows, similarity_increment
 from facefit.models.base import FaceModel
@@ -127,7 +126,9 @@ class FrameFitter:
         self.settings = settings
         self._sparser: dict[int, FrameFitter] = {}
         neutral = model.expression_vector()
-        self.jacobian = model.expression_jacobian(model.identity, neutral)  # (N, 3, n_ex)
+        self.jacobian = np.ascontiguousarray(
+            model.expression_jacobian(model.identity, neutral))  # (N, 3, n_ex)
+        self._rows = self.jacobian.reshape(-1, self.jacobian.shape[2])  # (3 N, n_ex) view
         # ψ enters linearly for a fixed identity: m(ψ) = base + J ψ, exactly
         self.base = model.instance(model.identity, neutral) - self.jacobian @ neutral
         self.candidates = candidate_mask(model, settings.exclude_regions)
@@ -154,6 +155,13 @@ class FrameFitter:
         keep = rows >= 0
         self.incidence = sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], cols[keep])),
                                        shape=(len(self.subset), len(ring)))
+        # the same arrays laid out for matrix-vector products: (3 S, n_ex) rows of the
+        # subset's coordinates, and the ring per coordinate (3, R) with (3 R, n_ex) rows
+        self._sub_rows = self.sub_jacobian.reshape(-1, self.sub_jacobian.shape[2])  # a view
+        self._ring_base_t = np.ascontiguousarray(self.ring_base.T)
+        self._ring_rows_t = np.ascontiguousarray(
+            self.ring_jacobian.transpose(1, 0, 2)).reshape(-1, self.ring_jacobian.shape[2])
+        self._corners = [np.ascontiguousarray(self.ring_faces[:, c]) for c in range(3)]
 
     def sparser(self, max_vertices: int) -> FrameFitter:
         """The same fitter on a sparser data subset (cheap screening of many starts)."""
@@ -166,17 +174,35 @@ class FrameFitter:
 
     def instance(self, psi: np.ndarray) -> np.ndarray:
         """The instance ``(N, 3)`` (model frame, mm) for expression weights ``psi``."""
-        return self.base + self.jacobian @ psi
+        return self.base + (self._rows @ psi).reshape(-1, 3)
+
+    def subset_points(self, psi: np.ndarray) -> np.ndarray:
+        """The data subset's vertices ``(S, 3)`` (model frame, mm) for expression ``psi``."""
+        return self.sub_base + (self._sub_rows @ psi).reshape(-1, 3)
 
     def subset_normals(self, psi: np.ndarray) -> np.ndarray:
         """Area-weighted unit normals ``(S, 3)`` of the data subset for expression ``psi``."""
-        v = self.ring_base + self.ring_jacobian @ psi
-        f = self.ring_faces
-        n = self.incidence @ face_cross_products(v, f)
+        x, y, z = self._ring_base_t + (self._ring_rows_t @ psi).reshape(3, -1)
+        i, j, k = self._corners
+        ax, ay, az = x[j] - x[i], y[j] - y[i], z[j] - z[i]
+        bx, by, bz = x[k] - x[i], y[k] - y[i], z[k] - z[i]
+        # the face cross products (F, 3), per coordinate, summed onto the subset
+        cross = np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+        n = self.incidence @ cross.T
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
+    @staticmethod
+    def _rigid_move(step: np.ndarray, offset: np.ndarray) -> float:
+        """An upper bound (mm) of how far a step's motion moves the matched points
+        ``offset`` ``(M, 3)`` (from the centre of the motion): the rotation ``step[:3]``
+        at the farthest of them, the translation ``step[3:6]`` and a scale change."""
+        reach = float(np.sqrt(np.einsum("ij,ij->i", offset, offset).max()))
+        move = np.linalg.norm(step[:3]) * reach + np.linalg.norm(step[3:6])
+        return float(move + (abs(step[6]) * reach if len(step) == 7 else 0.0))
+
     def fit(self, index: ClosestPoints, scan: Scan, pose: Similarity, psi: np.ndarray,
-            previous: np.ndarray | None, iterations: int) -> FrameResult:
+            previous: np.ndarray | None, iterations: int, *,
+            settle_mm: float = 0.0) -> FrameResult:
         """Joint Gauss–Newton on (pose increment, ψ), point-to-plane, bounded ψ.
 
         Each iteration linearises ``P(m(ψ))`` around the current pose with a small motion
@@ -185,6 +211,13 @@ class FrameFitter:
         alternating ψ and pose steps converge far more slowly along a moving face. Of an
         exclusive pair active on both sides after a step, the weaker is pinned to 0 for the
         following steps.
+
+        The correspondence threshold is annealed over ``iterations``. With ``settle_mm`` > 0
+        (a warm start), a step whose motion moves no matched point by ``settle_mm`` or more
+        (an upper bound, mm) skips the rest of the schedule: one last iteration at the
+        final threshold follows. ψ is solved afresh, exactly, in every iteration; what
+        takes iterations is the pose and its correspondences. A fit that starts where it
+        belongs takes two iterations, one that has to catch up up to ``iterations``.
         """
         s = self.settings
         k = self.sub_jacobian.shape[2]
@@ -195,10 +228,11 @@ class FrameFitter:
         lower = np.r_[np.full(q, -np.inf), self.lower]
         upper = np.r_[np.full(q, np.inf), self.upper]
         psi = np.clip(psi, self.lower, self.upper)
-        for it in range(iterations):
+        stage = 0  # of the threshold schedule: one per iteration unless the fit settles
+        for _ in range(iterations):
             normals = self.subset_normals(psi)
-            points = self.sub_base + self.sub_jacobian @ psi
-            max_distance = annealed(*s.max_distance, it, iterations)
+            points = self.subset_points(psi)
+            max_distance = annealed(*s.max_distance, stage, iterations)
             corr = find_correspondences(points, normals, pose, index,
                                         candidates=self.sub_candidates,
                                         max_distance=max_distance,
@@ -214,9 +248,9 @@ class FrameFitter:
             n = corr.normals[ok] @ rotation.T      # scan normals, scan frame
             centre = moved.mean(axis=0)
             offset = moved - centre
-            columns = [increment_plane_rows(offset, n, with_scale=s.fit_scale)]
-            columns.append(scale * np.einsum("ic,cd,idk->ik", n, rotation,
-                                             self.sub_jacobian[ok]))
+            # ψ's columns nᵀ s R J = s (Rᵀ n)ᵀ J, with Rᵀ n the model-frame normals
+            columns = [increment_plane_rows(offset, n, with_scale=s.fit_scale),
+                       scale * np.einsum("id,idk->ik", corr.normals, self.sub_jacobian)[ok]]
             rows = np.concatenate(columns, axis=1)
             rhs = np.einsum("ij,ij->i", n, corr.scan_targets[ok]
                             - (scale * self.sub_base[ok] @ rotation.T + pose.translation))
@@ -229,11 +263,20 @@ class FrameFitter:
             pinned = exclusive_pins(psi[None], self.pairs)[0]
             step_upper = upper.copy()
             step_upper[q:][pinned] = 0.0
-            step = solve_bounded_quadratic(hessian, gradient, lower,
-                                           np.maximum(step_upper, lower))
+            step_upper = np.maximum(step_upper, lower)
+            # the units at a bound now are the solver's first guess (the same solution,
+            # in fewer dense solves: from one frame to the next few units change sides)
+            free = np.zeros(q, dtype=bool)
+            guess = (np.r_[free, psi <= lower[q:]], np.r_[free, psi >= step_upper[q:]])
+            step = solve_bounded_quadratic(hessian, gradient, lower, step_upper, active=guess)
+            settled = settle_mm > 0 and stage < iterations - 1 and \
+                self._rigid_move(step[:q], offset) < settle_mm
             psi = step[q:]
             # the increment acts in the frame's coordinates, about the matched points
             pose = similarity_increment(step[:q], centre).compose(pose)
+            if stage == iterations - 1:
+                break
+            stage = iterations - 1 if settled else stage + 1
         return FrameResult(pose, psi, median, accepted)
 
 

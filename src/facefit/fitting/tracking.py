@@ -58,6 +58,11 @@ MIN_ACCEPTED = 0.3
 PLAUSIBLE_MEDIAN_MM = 0.8
 PLAUSIBLE_ACCEPTED = 0.6
 
+#: Cloud points per face vertex whose normals and rims the second thread computes ahead
+#: (from the last fitted pose): the closest alone left 100–300 points a frame for the
+#: fit itself to compute, once the face moved; the two closest leave 10–70.
+HINT_NEIGHBOURS = 2
+
 @dataclasses.dataclass(frozen=True)
 class TrackOptions(KeywordOptions):
     """Options of :func:`track`.
@@ -65,7 +70,12 @@ class TrackOptions(KeywordOptions):
     Attributes
     ----------
     iterations : int
-        Outer iterations per frame after a warm start.
+        Most outer iterations per frame after a warm start.
+    settle_mm : float
+        A warm-started fit whose pose step moves no matched point by this much (mm) takes
+        one last iteration at the final correspondence threshold and stops (0: always
+        ``iterations``). Frames of a still or slowly moving face then take two iterations,
+        faster motion up to ``iterations``.
     initial_iterations : int
         Outer iterations for a frame that starts from a fresh alignment.
     temporal_weight : float
@@ -100,6 +110,7 @@ class TrackOptions(KeywordOptions):
     """
 
     iterations: int = 4
+    settle_mm: float = 0.5
     initial_iterations: int = 15
     temporal_weight: float = 0.0
     expression_prior_weight: float = 1.0
@@ -238,8 +249,7 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
             t0 = time.perf_counter()
             frame = ahead.result()
             if k + 1 < len(sources):
-                hint = (None if pose is None
-                        else pose.apply(fitter.sub_base + fitter.sub_jacobian @ psi))
+                hint = None if pose is None else pose.apply(fitter.subset_points(psi))
                 ahead = helper.submit(_prepare_frame, model, sources, landmarks, k + 1, units,
                                       hint)
             fit = _track_frame(frame, model, fitter, opts, pose, psi)
@@ -257,14 +267,14 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
 def _prepare_frame(model: FaceModel, sources: Sequence, landmarks, k: int, units: str,
                    hint: np.ndarray | None) -> ScanInput:
     """Frame ``k`` read (unless given as a Scan), checked and indexed with its landmarks;
-    for a point cloud, the normals and rims of the points closest to ``hint`` ``(S, 3)``
-    (where the face is expected, scan frame, mm) computed ahead (the fit computes any
-    others it needs: same values)."""
+    for a point cloud, the normals and rims of the :data:`HINT_NEIGHBOURS` points closest
+    to each of ``hint`` ``(S, 3)`` (where the face is expected, scan frame, mm) computed
+    ahead (the fit computes any others it needs: same values)."""
     frame = read_scan_input(sources[k], None if landmarks is None else landmarks[k], model,
                             units=units, position=k, prefix="frame", digits=5)
     cloud = frame.scan.own_neighbourhoods() if frame.scan.is_point_cloud else None
     if hint is not None and cloud is not None and np.all(np.isfinite(hint)):
-        cloud.ensure(frame.index.nearest_vertex(hint)[1])
+        cloud.ensure(cloud.tree.query(hint, k=min(HINT_NEIGHBOURS, len(cloud)))[1])
     return frame
 
 
@@ -277,7 +287,8 @@ def _track_frame(frame: ScanInput, model: FaceModel, fitter: FrameFitter, opts: 
     frame_landmarks = frame.landmarks
     result = None
     if pose is not None and frame_landmarks is None:
-        result = fitter.fit(index, scan, pose, psi, psi, opts.iterations)
+        result = fitter.fit(index, scan, pose, psi, psi, opts.iterations,
+                            settle_mm=opts.settle_mm)
     # a warm start must fit well on most of the face, else the frame starts afresh
     reinitialised = result is None or not _plausible(result, opts.warm_start_max_median)
     if reinitialised:

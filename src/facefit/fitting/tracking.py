@@ -59,9 +59,11 @@ PLAUSIBLE_MEDIAN_MM = 0.8
 PLAUSIBLE_ACCEPTED = 0.6
 
 #: Cloud points per face vertex whose normals and rims the second thread computes ahead
-#: (from the last fitted pose): the closest alone left 100–300 points a frame for the
-#: fit itself to compute, once the face moved; the two closest leave 10–70.
-HINT_NEIGHBOURS = 2
+#: (from the last fitted pose). The closest alone leaves 100–300 points an iteration for
+#: the fit to compute, the two closest 10–70; but the second thread, which also reads
+#: the next frame and measures the last fit, is then the slower one (20k-point clouds:
+#: 17.6 frames/s with one, 15.8 with two, 12.1 with three).
+HINT_NEIGHBOURS = 1
 
 @dataclasses.dataclass(frozen=True)
 class TrackOptions(KeywordOptions):

@@ -48,17 +48,25 @@ def estimate_point_normals(
     if neighbours is None:
         k = int(min(max(k, 3), len(p)))
         neighbours = cKDTree(p).query(p, k=k, workers=-1)
-    return _pca_normals(p, p, neighbours[1], viewpoint=viewpoint, centre=p.mean(0))
+    nb, centroid = _neighbourhoods(np.ascontiguousarray(p.T), neighbours[1])
+    return _pca_normals(nb, centroid, p, viewpoint=viewpoint, centre=p.mean(0))
 
 
-def _pca_normals(points: np.ndarray, rows: np.ndarray, idx: np.ndarray, *,
+def _neighbourhoods(points: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbours' coordinates ``(3, M, k)`` of ids ``idx`` ``(M, k)`` into the
+    per-coordinate ``points`` ``(3, V)``, and their centroids ``(3, M)``."""
+    nb = np.empty((3, *idx.shape))
+    for c in range(3):
+        np.take(points[c], idx, out=nb[c])
+    return nb, nb.sum(axis=2) / idx.shape[1]
+
+
+def _pca_normals(nb: np.ndarray, centroid: np.ndarray, rows: np.ndarray, *,
                  viewpoint: np.ndarray | None, centre: np.ndarray) -> np.ndarray:
-    """Unit PCA normals ``(M, 3)`` at ``rows`` ``(M, 3)`` from their neighbours' ids
-    ``idx`` ``(M, k)`` into ``points``, flipped to face ``viewpoint`` (else away from
-    ``centre``). Row by row, so any subset of points gets the values the whole cloud does."""
-    nb = points[idx].transpose(2, 0, 1)  # (3, M, k): contiguous per coordinate
-    nb = nb - nb.mean(axis=2, keepdims=True)
-    x, y, z = nb
+    """Unit PCA normals ``(M, 3)`` at ``rows`` ``(M, 3)`` from their neighbourhoods
+    (:func:`_neighbourhoods`), flipped to face ``viewpoint`` (else away from ``centre``).
+    Row by row, so any subset of points gets the values the whole cloud does."""
+    x, y, z = nb - centroid[:, :, None]
     xx, xy, xz = (np.einsum("nk,nk->n", x, c) for c in (x, y, z))
     yy, yz, zz = np.einsum("nk,nk->n", y, y), np.einsum("nk,nk->n", y, z), \
         np.einsum("nk,nk->n", z, z)
@@ -70,11 +78,11 @@ def _pca_normals(points: np.ndarray, rows: np.ndarray, idx: np.ndarray, *,
     return unit_vectors(normals)
 
 
-def _rim_flags(points: np.ndarray, rows: np.ndarray, normals: np.ndarray, dist: np.ndarray,
-               idx: np.ndarray) -> np.ndarray:
-    """:func:`cloud_boundary_mask` of ``rows`` ``(M, 3)`` with their unit normals and their
-    neighbours' distances and ids ``(M, k)``."""
-    offset = points[idx].mean(axis=1) - rows
+def _rim_flags(centroid: np.ndarray, rows: np.ndarray, normals: np.ndarray,
+               dist: np.ndarray) -> np.ndarray:
+    """:func:`cloud_boundary_mask` of ``rows`` ``(M, 3)`` with their neighbours' centroids
+    ``(3, M)``, their unit normals and their neighbours' distances ``(M, k)``."""
+    offset = centroid.T - rows
     offset -= np.einsum("ij,ij->i", offset, normals)[:, None] * normals
     radius = dist[:, -1]
     # Inside a uniformly sampled disc the neighbour centroid is ~0; at a straight rim it is
@@ -104,7 +112,8 @@ def cloud_boundary_mask(points: np.ndarray, normals: np.ndarray, *, k: int = 16,
         k = int(min(max(k, 4), len(p)))
         neighbours = cKDTree(p).query(p, k=k, workers=-1)
     dist, idx = neighbours
-    return _rim_flags(p, p, np.asarray(normals, dtype=np.float64), dist, idx)
+    _, centroid = _neighbourhoods(np.ascontiguousarray(p.T), idx)
+    return _rim_flags(centroid, p, np.asarray(normals, dtype=np.float64), dist)
 
 
 #: Neighbours per point behind a point cloud's normals and rim flags.
@@ -146,6 +155,7 @@ class CloudNeighbourhoods:
         # time to build, and queries of a tracked frame no slower (20k points, measured)
         self.tree = cKDTree(self.points, leafsize=32, balanced_tree=False)
         self.centre = self.points.mean(0)
+        self._coordinates = np.ascontiguousarray(self.points.T)  # (3, V): fast gathers
         self.given_normals = None if normals is None else unit_vectors(
             np.asarray(normals, dtype=np.float64))
         self._normals = (np.zeros((n, 3)) if self.given_normals is None
@@ -176,10 +186,11 @@ class CloudNeighbourhoods:
         rows = self.points[todo]
         dist, idx = self.tree.query(rows, k=self.k, workers=-1 if len(todo) >= 20_000 else 1)
         dist, idx = dist.reshape(len(todo), -1), idx.reshape(len(todo), -1)
+        nb, centroid = _neighbourhoods(self._coordinates, idx)
         if self.given_normals is None:
-            self._normals[todo] = _pca_normals(self.points, rows, idx, viewpoint=None,
+            self._normals[todo] = _pca_normals(nb, centroid, rows, viewpoint=None,
                                                centre=self.centre)
-        self._rim[todo] = _rim_flags(self.points, rows, self._normals[todo], dist, idx)
+        self._rim[todo] = _rim_flags(centroid, rows, self._normals[todo], dist)
         self._known[todo] = True
 
     def normals_at(self, ids: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from os import PathLike
 
 import numpy as np
@@ -243,8 +243,10 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
     # A second thread reads and indexes frame k + 1 while frame k is fitted (the file
     # parsing, KD-tree and neighbour searches release the GIL), with the normals and rims
     # of the cloud points where frame k's warm start puts the face, and then measures
-    # frame k's fit: only the fits themselves run one after the other.
-    finished = []
+    # frame k's fit: only the fits themselves run one after the other. When that thread is
+    # still busy with frame k + 1 once frame k is fitted, this one measures frame k itself
+    # instead of waiting.
+    finished: list[FrameFit | Future] = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="facefit-frames") as helper:
         ahead = helper.submit(_prepare_frame, model, sources, landmarks, 0, units, None)
         for k in range(len(sources)):
@@ -258,10 +260,13 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
             fit.metrics["seconds"] = time.perf_counter() - t0
             pose, psi = fit.pose, fit.expression
             warnings.extend(fit.warnings)
-            finished.append(helper.submit(_measure_frame, fit, frame.index, fitter))
+            if k + 1 < len(sources) and not ahead.done():
+                finished.append(_measure_frame(fit, frame.index, fitter))
+            else:
+                finished.append(helper.submit(_measure_frame, fit, frame.index, fitter))
             if progress:
                 progress("tracking", k + 1, len(sources))
-        fits = [done.result() for done in finished]
+        fits = [done.result() if isinstance(done, Future) else done for done in finished]
     return TrackingResult(fits, list(model.expression_names), model.faces, opts,
                           time.perf_counter() - t_start, warnings, fitter.candidates)
 

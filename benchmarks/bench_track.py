@@ -27,10 +27,11 @@ than the identity RMS on every test scan.
 - 20k-point clouds as PLY files, the way ``facefit track`` and the shared evaluator's
   ``trackfps`` get them: the first test scan's surface sampled afresh per frame (a still
   sequence), with and without the triangles' normals in the file, tracked from the files
-  (reading counted). Baseline, same run: the same frames with every point's normal and rim
-  computed when the file is read (what loading a cloud did before normals and rims were
-  computed per point where the face lands, and before the next frame was prepared in a
-  second thread).
+  (reading counted). Baselines, same run: every warm frame taking all its iterations
+  (``settle_mm=0``: before a settled warm fit stopped early), and the same frames with
+  every point's normal and rim computed when the file is read (what loading a cloud did
+  before normals and rims were computed per point where the face lands, and before the
+  next frame was prepared in a second thread).
 
 Targets (issue 15): 30 frames/s warm on 20k-point clouds with normals, 20 without.
 
@@ -55,7 +56,7 @@ import numpy as np
 
 from facefit.fitting.metrics import distance_summary, points_to_surface
 from facefit.fitting.personalize import personalize
-from facefit.fitting.tracking import track
+from facefit.fitting.tracking import TrackOptions, track
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.pointcloud import cloud_boundary_mask, estimate_point_normals
 from facefit.geometry.scan import Scan, load_scan
@@ -280,18 +281,23 @@ def cloud_files(person: Path, model, n_frames: int) -> None:
             warm = [f.metrics["seconds"] for f in result.frames
                     if not f.metrics["reinitialised"]]
             rates = {"eager": 1.0 / (read + float(np.mean(warm)))}
-            # facefit now: track() reads the files (the next one in a second thread)
-            t = time.perf_counter()
-            result = track(model, paths)
-            total = time.perf_counter() - t
-            rates["per point"] = (len(paths) - 1) / (total - result.frames[0].metrics["seconds"])
+            # facefit now: track() reads the files (the next one in a second thread), and
+            # a warm fit that has settled stops early; baseline: every warm frame takes
+            # all its iterations (settle_mm=0, before the early stop)
+            for label, extra in (("per point", {}), ("all iterations", {"settle_mm": 0.0})):
+                t = time.perf_counter()
+                result = track(model, paths, **extra)
+                total = time.perf_counter() - t
+                rates[label] = (len(paths) - 1) / (total - result.frames[0].metrics["seconds"])
             target = TARGET_FPS[normals]
             fps = rates["per point"]
             print(f"20k-cloud PLY files, {'with' if normals else 'without'} normals in the "
                   f"file ({n_frames} frames, still sequence): {fps:.1f} frames/s after the "
                   f"first [{'OK' if fps >= target else 'BELOW'} target {target:.0f}]; "
-                  f"baseline eager normals and rims {rates['eager']:.1f} frames/s: ratio "
-                  f"{fps / rates['eager']:.2f}x")
+                  f"baselines: every warm frame all {TrackOptions().iterations} iterations "
+                  f"{rates['all iterations']:.1f} frames/s (ratio "
+                  f"{fps / rates['all iterations']:.2f}x), eager normals and rims "
+                  f"{rates['eager']:.1f} frames/s (ratio {fps / rates['eager']:.2f}x)")
 
 
 def main() -> None:

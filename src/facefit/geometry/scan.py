@@ -285,14 +285,16 @@ def _build_scan(
         raise FileFormatError(where, "expected vertices, found none")
     if len(v) > MAX_VERTICES:
         raise FileFormatError(where, f"expected at most {MAX_VERTICES} vertices, found {len(v)}")
-    bad = ~np.all(np.isfinite(v), axis=1)
-    if bad.any():
+    # whole-array checks first: reductions over rows of three are ~10x slower, so they
+    # only run to name the offending vertices
+    if not np.isfinite(v).all():
+        bad = ~np.all(np.isfinite(v), axis=1)
         raise FileFormatError(
             where, f"expected finite coordinates, found NaN/inf in {int(bad.sum())} vertices "
             f"(first: {int(np.flatnonzero(bad)[0])})"
         )
-    huge = np.abs(v).max(axis=1) > MAX_ABS_COORDINATE
-    if huge.any():
+    if max(-float(v.min()), float(v.max())) > MAX_ABS_COORDINATE:
+        huge = np.abs(v).max(axis=1) > MAX_ABS_COORDINATE
         first = int(np.flatnonzero(huge)[0])
         raise FileFormatError(
             where, f"{int(huge.sum())} vertices lie implausibly far out (first: vertex "

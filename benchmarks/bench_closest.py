@@ -20,7 +20,8 @@ from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.scan import load_scan
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve() / "data" / "bench"
+SHARED = Path(os.environ.get("FACEFIT_SHARED", REPO.parent / "shared")).resolve()
+DEFAULT = SHARED / "data" / "bench"
 
 
 def timed(fn, repeat: int = 3) -> tuple[float, object]:

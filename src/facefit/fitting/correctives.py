@@ -96,9 +96,10 @@ def with_expression_correctives(model: FaceModel, fine: FaceModel, fitter: PassF
                   if not s.neutral and s.expression.max(initial=0.0) > MIN_EXPRESSION_WEIGHT]
     if not expressive or not hasattr(model, "with_expression_basis"):
         return fine
-    fields = fitter.residual_fields(identity, offsets, landmark_weight=landmark_weight)
+    fields = fitter.residual_fields(identity, offsets, expressive,
+                                    landmark_weight=landmark_weight)
     n = model.n_vertices
-    residuals = fields[expressive, :n, None] * fitter.directions[None, :n]
+    residuals = fields[:, :n, None] * fitter.directions[None, :n]
     delta = expression_correctives(residuals, np.stack([fitter.states[k].expression
                                                         for k in expressive]))
     log.info("expression correctives from %d scans: up to %.2f mm per unit", len(expressive),

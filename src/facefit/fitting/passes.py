@@ -344,11 +344,11 @@ class PassFitter:
                 self.progress(label, it + 1, iterations)
         return identity, offsets
 
-    def residual_fields(self, identity: np.ndarray, offsets: np.ndarray, *,
+    def residual_fields(self, identity: np.ndarray, offsets: np.ndarray, scans: list[int], *,
                         landmark_weight: float) -> np.ndarray:
-        """Per scan, what the fit still misses: ``(K, N)`` offsets (mm) along
-        :attr:`directions` that would fit that scan alone on top of the current fit
-        (``offsets``, ``(N,)``, included), under a smooth (quadratic Laplacian) prior.
+        """For the states ``scans`` (indices), what the fit still misses: ``(K, N)`` offsets
+        (mm) along :attr:`directions` that would fit each scan alone on top of the current
+        fit (``offsets``, ``(N,)``, included), under a smooth (quadratic Laplacian) prior.
 
         Correspondences at the pass's final threshold, as its last iteration had them.
         """
@@ -358,7 +358,7 @@ class PassFitter:
         omega = 0.5 * o.regularizer_weight * charbonnier_weights(np.zeros((n, 3)),
                                                                  o.charbonnier_epsilon)
         fields = []
-        for state in self.states:
+        for state in (self.states[k] for k in scans):
             samples = CoverageSamples.from_scan(state.scan, state.pose, self.coverage_box)
             data = self.scan_data(state, samples, identity, self._offsets(offsets),
                                   max_distance=o.max_distance[1],

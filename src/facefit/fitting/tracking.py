@@ -34,7 +34,6 @@ from facefit.fitting.inputs import (
     expand_frames,
     in_scan_units,
     read_scan_input,
-    require_ibug68,
 )
 from facefit.fitting.metrics import distance_summary, fit_to_scan_distances
 from facefit.fitting.priors import DEFAULT_FROZEN_EXPRESSIONS
@@ -341,7 +340,6 @@ def _plausible(result, max_median: float) -> bool:
 def _initial_frame_poses(model: FaceModel, frame: ScanInput, with_scale: bool
                          ) -> list[Similarity]:
     """Candidate starts of a frame: from its landmarks, else the automatic alignment's."""
-    if frame.landmarks is not None:
-        require_ibug68(model)
+    if frame.landmarks is not None:   # read_scan_input checked the model has ibug68
         return [landmark_pose(model, frame.landmarks, with_scale=with_scale)]
     return automatic_poses(model, frame.scan, frame.index, frame.where, with_scale=with_scale)

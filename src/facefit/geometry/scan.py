@@ -320,7 +320,7 @@ def _build_scan(
         f = _drop_bad_faces(v, f, where)
         if len(f) == 0:
             raise FileFormatError(where, "every triangle is degenerate or duplicate")
-        v, f, source = _keep_main_components(v, f, where)
+        v, f, source, face_pieces = _keep_main_components(v, f, where)
     elif len(v) < 10:
         raise FileFormatError(
             where, f"expected at least 10 points in a point cloud, found {len(v)}"
@@ -345,7 +345,7 @@ def _build_scan(
         )
     v = v * to_mm
     if len(f):
-        f = _orient_outwards(v, f, where)
+        f = _orient_outwards(v, f, face_pieces, where)
         normals = vertex_normals(v, f)
         boundary = boundary_vertex_mask(f, len(v))
         cloud = None
@@ -393,7 +393,9 @@ def _drop_bad_faces(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
 
 def _keep_main_components(
     v: np.ndarray, f: np.ndarray, where: str
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The kept pieces: vertices, triangles, source vertex ids and the piece of each kept
+    triangle ``(F',)`` (for :func:`_orient_outwards`)."""
     n = len(v)
     n_comp, labels = connected_pieces(f, n)
     used = np.zeros(n, dtype=bool)
@@ -424,12 +426,14 @@ def _keep_main_components(
             100.0 * comp_area[keep_comp].sum() / comp_area.sum(), dropped_comp,
             int((~keep_comp[labels[f[:, 0]]]).sum()), n_unused,
         )
+    face_pieces = labels[f[:, 0]]
     if keep_v.all():
-        return v, f, np.arange(n, dtype=np.int64)
+        return v, f, np.arange(n, dtype=np.int64), face_pieces
     remap = np.full(n, -1, dtype=np.int64)
     remap[keep_v] = np.arange(int(keep_v.sum()))
-    keep_f = keep_comp[labels[f[:, 0]]]
-    return v[keep_v], remap[f[keep_f]], np.flatnonzero(keep_v).astype(np.int64)
+    keep_f = keep_comp[face_pieces]
+    return (v[keep_v], remap[f[keep_f]], np.flatnonzero(keep_v).astype(np.int64),
+            face_pieces[keep_f])
 
 
 #: A piece decides its own winding when its normals' flux about its own centroid is at
@@ -438,7 +442,8 @@ def _keep_main_components(
 OWN_WINDING_FLUX = 0.05
 
 
-def _orient_outwards(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
+def _orient_outwards(v: np.ndarray, f: np.ndarray, piece: np.ndarray, where: str
+                     ) -> np.ndarray:
     """Flip the triangles of each piece whose area-weighted normals point towards its centroid.
 
     Scanner meshes are consistently wound but not always outwards; an open face surface or a
@@ -446,13 +451,12 @@ def _orient_outwards(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
     Each connected piece is judged about its own centroid, so that a large flat piece beside
     the face (a table, a backdrop), whose flux about the whole mesh's centroid can outweigh
     the face's, does not turn the face inside out; a piece too flat to tell follows the
-    whole mesh.
+    whole mesh. ``piece`` ``(F,)``: the connected piece of each triangle.
     """
     cross = face_cross_products(v, f)
     centres = v[f].mean(axis=1)                                  # (F, 3)
     whole = float(np.einsum("ij,ij->", cross, centres - v.mean(0)))
-    n_pieces, labels = connected_pieces(f, len(v))
-    piece = labels[f[:, 0]]                                      # (F,)
+    n_pieces = int(piece.max()) + 1
     area = np.linalg.norm(cross, axis=1)
     piece_area = np.bincount(piece, weights=area, minlength=n_pieces)
     piece_centre = np.stack([np.bincount(piece, weights=area * centres[:, k],

@@ -837,7 +837,9 @@ def main(argv: list[str] | None = None) -> int:
     model, info = build_model(wheel)
     from facefit.models.native import save_native
 
-    save_native(model, args.output, dtype=np.float32)
+    # level 6, as the committed file was written (numpy's savez_compressed): a rebuild
+    # from the same wheel gives the same bytes
+    save_native(model, args.output, dtype=np.float32, compresslevel=6)
     if args.pictures:
         write_pictures(model, args.pictures)
     identity = info["identity"]

@@ -11,7 +11,7 @@ import pytest
 
 import facefit
 from facefit.errors import FileFormatError, InvalidInputError
-from facefit.models.native import is_native, load_native, model_arrays, save_native
+from facefit.models.native import is_native, load_native, model_arrays, save_native, write_npz
 
 
 def assert_same_model(back, model, dtype):
@@ -74,13 +74,33 @@ def test_truncated_file(linear_model, tmp_path):
 
 def test_corrupted_member(linear_model, tmp_path):
     path = tmp_path / "m.npz"
-    save_native(linear_model, path, compress=False)
+    save_native(linear_model, path, compresslevel=0)
     data = bytearray(path.read_bytes())
     start = data.find(b"\x93NUMPY", data.find(b"mean.npy"))  # header of the mean array
     data[start:start + 6] = b"garbag"
     path.write_bytes(bytes(data))
     with pytest.raises(FileFormatError, match=r"m.npz"):
         load_native(path)
+
+
+def test_write_npz_levels(linear_model, tmp_path):
+    """Every level reads back exactly; level 6 is byte for byte numpy's savez_compressed
+    (the committed default model's level), level 0 stores; a higher level is smaller."""
+    arrays = model_arrays(linear_model)
+    sizes = {}
+    for level in (0, 1, 3, 6):
+        path = tmp_path / f"l{level}.npz"
+        write_npz(path, arrays, compresslevel=level)
+        sizes[level] = path.stat().st_size
+        with np.load(path, allow_pickle=False) as back:
+            assert sorted(back.files) == sorted(arrays)
+            for key, value in arrays.items():
+                np.testing.assert_array_equal(back[key], value)
+    np.savez_compressed(tmp_path / "numpy.npz", **arrays)
+    assert (tmp_path / "l6.npz").read_bytes() == (tmp_path / "numpy.npz").read_bytes()
+    assert sizes[0] > sizes[1] >= sizes[3] >= sizes[6]
+    with zipfile.ZipFile(tmp_path / "l0.npz") as archive:
+        assert {i.compress_type for i in archive.infolist()} == {zipfile.ZIP_STORED}
 
 
 def test_foreign_npz(tmp_path):

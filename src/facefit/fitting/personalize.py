@@ -30,7 +30,7 @@ from os import PathLike
 import numpy as np
 
 from facefit._options import KeywordOptions
-from facefit._threads import single_threaded_blas
+from facefit._runtime import with_fitting_runtime
 from facefit.errors import InvalidInputError
 from facefit.fitting.checks import check_face_overlap, check_face_shape, fit_warnings
 from facefit.fitting.correctives import with_expression_correctives
@@ -295,7 +295,7 @@ def _face_candidates(model: FaceModel, candidates: np.ndarray) -> np.ndarray:
     return face & candidates
 
 
-@single_threaded_blas
+@with_fitting_runtime
 def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | PathLike],
                 landmarks: Sequence | None = None, *, units: str = "auto",
                 neutral: int | str | PathLike | None = "auto",

@@ -191,7 +191,7 @@ _MAX_ANALYSES = 4
 @functools.cache
 def _cholmod_blas():
     """threadpoolctl's handle on the BLAS CHOLMOD (cvxopt) loaded, to hold it at one
-    thread as :func:`facefit._threads.single_threaded_blas` does the others (it is loaded
+    thread as :func:`facefit._runtime.fitting_runtime` does the others (it is loaded
     inside such a block, after the limit was set)."""
     from threadpoolctl import ThreadpoolController
 

@@ -24,7 +24,7 @@ from os import PathLike
 import numpy as np
 
 from facefit._options import KeywordOptions
-from facefit._threads import single_threaded_blas
+from facefit._runtime import with_fitting_runtime
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
 from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
@@ -194,7 +194,7 @@ class TrackingResult:
         return np.stack([f.expression for f in self.frames])
 
 
-@single_threaded_blas
+@with_fitting_runtime
 def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathLike], *,
           landmarks: Sequence | None = None, units: str = "auto",
           progress: Callable[[str, int, int], None] | None = None,

@@ -48,7 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from facefit._options import KeywordOptions
-from facefit._threads import single_threaded_blas
+from facefit._runtime import with_fitting_runtime
 from facefit.errors import FacefitError, InvalidInputError
 from facefit.fitting.priors import (
     DEFAULT_FROZEN_EXPRESSIONS,
@@ -239,7 +239,7 @@ def _interpolate_rotations(times: np.ndarray, known: np.ndarray, rotvecs: np.nda
     return slerp(np.clip(times, times[idx[0]], times[idx[-1]])).as_rotvec()
 
 
-@single_threaded_blas
+@with_fitting_runtime
 def track_video(model: FaceModel | str | PathLike, video: str | PathLike, *,
                 fps: float | None = None,
                 progress: Callable[[str, int, int], None] | None = None,

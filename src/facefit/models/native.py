@@ -221,21 +221,41 @@ def model_arrays(model: FaceModel, *, dtype=np.float64, compact: bool = True
     return arrays
 
 
+#: zlib level of compressed model files. Level 3 makes the default model personalised
+#: (float32) 7.01 MB in 0.45 s; numpy's ``savez_compressed`` (level 6) 7.03 MB in 0.93 s;
+#: level 1 7.43 MB in 0.30 s.
+NPZ_COMPRESSLEVEL = 3
+
+
 def save_native(model: FaceModel, path: str | PathLike, *, dtype=np.float64,
-                compress: bool = True, compact: bool = True) -> None:
+                compresslevel: int = NPZ_COMPRESSLEVEL, compact: bool = True) -> None:
     """Write ``model`` to ``path`` (``.npz``) atomically.
 
     ``dtype=np.float32`` halves the size at ~1e-4 mm precision (used for the embedded model).
     ``compact``: the bases of a subdivided model (a personalised one) are stored once, on
     the coarse mesh (see the module docstring: the default model personalised is 6.8 MB
-    instead of 29 MB in float32).
+    instead of 29 MB in float32). ``compresslevel``: zlib level 1–9, 0 to store the
+    arrays uncompressed.
     """
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
     arrays = model_arrays(model, dtype=dtype, compact=compact)
     with atomic_path(path) as tmp:
-        (np.savez_compressed if compress else np.savez)(tmp, **arrays)
+        write_npz(tmp, arrays, compresslevel=compresslevel)
+
+
+def write_npz(path: str | PathLike, arrays: dict[str, np.ndarray], *,
+              compresslevel: int) -> None:
+    """Write ``arrays`` as an ``.npz`` archive (what ``np.load`` reads), deflated at
+    ``compresslevel`` (1–9; 0 stores them uncompressed); never pickles. At level 6 the
+    bytes are those of ``np.savez_compressed``."""
+    compression = zipfile.ZIP_DEFLATED if compresslevel else zipfile.ZIP_STORED
+    with zipfile.ZipFile(path, "w", compression=compression,
+                         compresslevel=compresslevel or None) as archive:
+        for key, value in arrays.items():
+            with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def is_native(path: str | PathLike) -> bool:

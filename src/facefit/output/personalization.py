@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import json
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from os import PathLike
 from pathlib import Path
 
 import numpy as np
 
 from facefit._atomic import atomic_path
+from facefit._runtime import with_fitting_runtime
 from facefit.fitting.personalize import PersonalizationResult
 from facefit.models.native import save_native
 from facefit.output.folders import check_output_folder, unique_stems, write_mesh
@@ -91,6 +93,7 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
     }
 
 
+@with_fitting_runtime
 def write_personalization(result: PersonalizationResult, out_dir: str | PathLike) -> Path:
     """Write ``result`` as the output folder described in the module docstring.
 
@@ -103,19 +106,27 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
     stems = unique_stems(result.fits)
     with atomic_path(out_dir) as tmp:
         (tmp / "fits").mkdir(parents=True)
+        # The two models are compressed on a second thread while this one renders the
+        # report (zlib releases the GIL: 0.9 s of the 4.3 s of writing, hidden on 2 cores).
         # float32 keeps the files at half the size; 1e-5 mm is far below any fit error.
         # The personalised model's bases are the source's subdivided: stored once, on
-        # the coarse mesh (native format version 2; 6.7 MB instead of 28 MB)
-        save_native(result.model, tmp / "personalized.npz", dtype=np.float32)
-        save_native(result.identity_model, tmp / "identity.npz", dtype=np.float32)
-        for fit, stem in zip(result.fits, stems, strict=True):
-            write_mesh(tmp / "fits" / f"{stem}.generic.ply",
-                       fit.to_scan_units(fit.generic_vertices, fit.generic_pose),
-                       result.identity_model.faces)
-            write_mesh(tmp / "fits" / f"{stem}.personalized.ply",
-                       fit.to_scan_units(fit.personalized_vertices), result.model.faces)
-        report = report_dict(result, stems)
-        (tmp / "report.json").write_text(json.dumps(report, indent=1))
-        write_personalization_report(result, tmp, stems=stems)
+        # the coarse mesh (native format version 2; 7.0 MB instead of 28 MB)
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            models = pool.submit(_save_models, result, tmp)
+            for fit, stem in zip(result.fits, stems, strict=True):
+                write_mesh(tmp / "fits" / f"{stem}.generic.ply",
+                           fit.to_scan_units(fit.generic_vertices, fit.generic_pose),
+                           result.identity_model.faces)
+                write_mesh(tmp / "fits" / f"{stem}.personalized.ply",
+                           fit.to_scan_units(fit.personalized_vertices), result.model.faces)
+            report = report_dict(result, stems)
+            (tmp / "report.json").write_text(json.dumps(report, indent=1))
+            write_personalization_report(result, tmp, stems=stems)
+            models.result()  # its error, if any, fails the folder
     log.info("wrote %s", out_dir)
     return out_dir
+
+
+def _save_models(result: PersonalizationResult, folder: Path) -> None:
+    save_native(result.model, folder / "personalized.npz", dtype=np.float32)
+    save_native(result.identity_model, folder / "identity.npz", dtype=np.float32)

@@ -14,6 +14,7 @@ from os import PathLike
 from pathlib import Path
 
 from facefit._atomic import atomic_path
+from facefit._runtime import with_fitting_runtime
 from facefit.animation.curves import FACEFIT_POSE_NAMES
 from facefit.fitting.tracking import TrackingResult
 from facefit.output.folders import check_output_folder, unique_stems, write_mesh
@@ -44,6 +45,7 @@ def write_coefficients_csv(result: TrackingResult, path: str | PathLike) -> None
                              *(f"{v:.6f}" for v in fit.expression)])
 
 
+@with_fitting_runtime
 def write_tracking(result: TrackingResult, out_dir: str | PathLike) -> Path:
     """Write ``OUT/coefficients.csv`` and ``OUT/fits/<frame stem>.ply`` atomically.
 

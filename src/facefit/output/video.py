@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from facefit._atomic import atomic_path
+from facefit._runtime import with_fitting_runtime
 from facefit.animation.curves import ExpressionCurves
 from facefit.animation.livelink import write_live_link
 from facefit.errors import InvalidInputError
@@ -73,6 +74,7 @@ def video_report(result: VideoTrackingResult, options: dict | None = None) -> di
     }
 
 
+@with_fitting_runtime
 def write_video_tracking(result: VideoTrackingResult, out_dir: str | PathLike, *,
                          model: FaceModel | None = None, livelink: bool = False,
                          preview: bool = False, options: dict | None = None,

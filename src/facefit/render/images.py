@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import logging
 from collections.abc import Sequence
@@ -45,17 +46,27 @@ def colorbar(vmin: float, vmax: float, *, cmap: str = "magma", label: str = "",
     -------
     (height, width, 3) uint8
     """
+    width, height = _image_size(width, height)
+    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
+        raise InvalidInputError(f"colorbar needs finite vmin < vmax, got {vmin}, {vmax}")
+    if extend not in ("neither", "min", "max", "both"):
+        raise InvalidInputError(f"extend must be neither/min/max/both, got {extend!r}")
+    swatch = tuple(float(c) for c in _color(nan_color, "nan_color"))
+    # A report draws the same few strips many times (one per heat map, 0.13 s each).
+    return _colorbar(float(vmin), float(vmax), cmap, label, height, width, extend, nan_label,
+                     swatch).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _colorbar(vmin: float, vmax: float, cmap, label: str, height: int, width: int,
+              extend: str, nan_label: str | None, nan_color: tuple[float, ...]) -> np.ndarray:
+    """:func:`colorbar` on checked arguments (read-only result: callers get copies)."""
     # Imported here: matplotlib's text machinery is only needed for this strip.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
-    width, height = _image_size(width, height)
-    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmin < vmax):
-        raise InvalidInputError(f"colorbar needs finite vmin < vmax, got {vmin}, {vmax}")
-    if extend not in ("neither", "min", "max", "both"):
-        raise InvalidInputError(f"extend must be neither/min/max/both, got {extend!r}")
     dpi = 100
     fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor="white")
     FigureCanvasAgg(fig)
@@ -68,13 +79,15 @@ def colorbar(vmin: float, vmax: float, *, cmap: str = "magma", label: str = "",
         bar.set_label(label, fontsize=9)
     if nan_label:
         swatch = fig.add_axes((0.1, 0.025, 0.2, 0.04))
-        swatch.set_facecolor(tuple(_color(nan_color, "nan_color")))
+        swatch.set_facecolor(nan_color)
         swatch.set_xticks([])
         swatch.set_yticks([])
         fig.text(0.34, 0.045, nan_label, fontsize=8, va="center")
     fig.canvas.draw()
     rgba = np.asarray(fig.canvas.buffer_rgba())
-    return np.ascontiguousarray(rgba[:height, :width, :3])
+    strip = np.ascontiguousarray(rgba[:height, :width, :3])
+    strip.flags.writeable = False
+    return strip
 
 
 def hstack_images(images: Sequence[np.ndarray], *, pad: int = 8,

@@ -262,12 +262,27 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
             progress(_progress_counts(rows, running=0))
         return table()
     n_workers = workers or max(1, min(os.cpu_count() or 1, len(todo)))
+    folder = None
     try:
         # the cluster first: an unreachable scheduler leaves no output behind
         with _terminate_as_exception(), _client(client, workers=n_workers) as dask_client:
-            _run(dask_client, todo, rows, prepare(), table, model=str(model),
+            folder = prepare()
+            _run(dask_client, todo, rows, folder, table, model=str(model),
                  overwrite=overwrite, strict=strict, options=options, retries=retries,
                  progress=progress)
+    except BaseException:
+        # The cluster is closed now. A person whose worker committed its folder just as
+        # the batch stopped (before its result reached here) is done, not interrupted.
+        if folder is not None:
+            for person in todo:
+                row = rows[person.name]
+                report = None if row["status"] != "interrupted" else finished_report(
+                    out / person.name, person, model_name=face_model.name, options=options,
+                    strict=strict)
+                if report is not None:
+                    row.update(headline_metrics(report), status="done")
+            folder.write(table(), finished=False)
+        raise
     finally:
         # after a local cluster is closed its killed workers' temporary folders can go
         if out.is_dir():

@@ -41,11 +41,46 @@ def test_independent_scans_recover_the_true_corrections():
     assert 0.5 < ratio < 1.0
 
 
+def test_support_shares_each_vertex_among_the_units_that_move_it():
+    """Against a naive loop over vertices: at each vertex, the ridge solution over the
+    units whose support holds it, zeros for the others."""
+    rng = np.random.default_rng(2)
+    k, n, units = 3, 12, 5
+    residuals = rng.normal(size=(k, n, 3))
+    psi = rng.uniform(0.0, 1.0, size=(k, units))
+    support = rng.uniform(size=(n, units)) < 0.5
+    support[0] = False                                  # a vertex no unit moves
+    delta = expression_correctives(residuals, psi, ridge=0.1, support=support)
+    for i in range(n):  # the reference: one small problem per vertex
+        p_i = psi * support[i]
+        expected = p_i.T @ np.linalg.solve(p_i @ p_i.T + 0.1 * np.eye(k), residuals[:, i])
+        np.testing.assert_allclose(delta[i].T, expected, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(delta[~support.any(1)], 0.0)
+    np.testing.assert_array_equal(delta.transpose(0, 2, 1)[~support], 0.0)
+
+
+def test_a_residual_goes_to_the_unit_that_moves_there():
+    # one scan: unit 0 (weight 0.6) moves vertex 0 only, unit 1 (weight 1.0) vertex 1 only.
+    # Masking after an unmasked solve would give vertex 0 only 0.6 / 1.46 of its residual
+    # (the rest went to unit 1, which cannot move it); solved with the support, 0.6 / 0.46.
+    residual = np.ones((1, 2, 3))
+    support = np.array([[True, False], [False, True]])
+    delta = expression_correctives(residual, np.array([[0.6, 1.0]]), ridge=0.1,
+                                   support=support)
+    np.testing.assert_allclose(delta[0, :, 0], 0.6 / 0.46)
+    np.testing.assert_allclose(delta[1, :, 1], 1.0 / 1.1)
+    np.testing.assert_array_equal(delta[0, :, 1], 0.0)
+    np.testing.assert_array_equal(delta[1, :, 0], 0.0)
+
+
 def test_bad_shapes_and_ridge_are_refused():
     with pytest.raises(ValueError, match="same K"):
         expression_correctives(np.zeros((2, 5, 3)), np.zeros((3, 4)))
     with pytest.raises(ValueError, match="ridge"):
         expression_correctives(np.zeros((1, 5, 3)), np.zeros((1, 4)), ridge=0.0)
+    with pytest.raises(ValueError, match=r"support must be \(N, n_ex\) = \(5, 4\)"):
+        expression_correctives(np.zeros((1, 5, 3)), np.zeros((1, 4)),
+                               support=np.ones((5, 3), dtype=bool))
 
 
 def test_support_is_where_a_unit_moves_the_face():
@@ -63,7 +98,7 @@ def test_a_person_who_smiles_differently_gets_their_own_expression_shapes():
     # and unit 1 at 0.8 (with unit 3). The personalised model's shapes of those units come
     # closer to the person's, and a held-out expression of the person is tracked closer to
     # the truth. Two scans cannot tell which of their units a residual belongs to, so the
-    # gain is partial: measured, the shapes' RMS error 0.206 -> 0.185 and 0.201 -> 0.176 mm,
+    # gain is partial: measured, the shapes' RMS error 0.206 -> 0.186 and 0.201 -> 0.173 mm,
     # the held-out vertex error 0.080 -> 0.067 mm.
     model = face_model()
     rng = np.random.default_rng(3)

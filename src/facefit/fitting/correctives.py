@@ -12,7 +12,15 @@ the ``(K, n_ex)`` weights of the K scans, ``ΔV`` is the minimum-norm ridge solu
 ``Ψ ΔV = R``: ``ΔV = Ψᵀ (Ψ Ψᵀ + λ I)⁻¹ R``. A unit no scan used keeps its shape; a unit
 used by one scan takes the share of that scan's residual its weight asks for; the ridge
 ``λ`` keeps a weakly used unit from taking a large shape to explain a small weight. A
-unit's correction is kept only where the unit itself moves the face (its support).
+unit is corrected only where the unit itself moves the face (its support), and the
+residual at a vertex is shared among the units that move it: each vertex solves its own
+ridge problem over those units (``Ψ`` with the other columns zeroed), so a jaw residual
+goes to the jaw's units and not to a brow unit that happened to be active in the scan.
+On ICT's three bench people (a different model's expressions), solving with the support
+instead of masking afterwards, together with :data:`RESIDUAL_MAX_DISTANCE_MM`, took the
+personalised RMS with landmarks from 0.41–0.56 to 0.35–0.53 mm on brows, from 0.43–0.55 to
+0.33–0.48 mm on smiles and from 0.99–1.05 to 0.55–0.61 mm on open mouths (person011_0
+with the support alone: brows 0.41 → 0.34, smile 0.43 → 0.33, open 0.99 → 0.83).
 """
 
 from __future__ import annotations
@@ -33,6 +41,14 @@ log = logging.getLogger(__name__)
 #: one scan takes less than half of that scan's residual (0.3 / (0.09 + λ)).
 CORRECTIVE_RIDGE = 0.1
 
+#: Correspondence threshold (mm) of the residual fields. What an expression leaves
+#: unexplained can lie beyond the fit's final threshold (3 mm), which then never sees it:
+#: ICT's open mouth left the person's chin 3.4 mm outside the fit (person011_0: the worst
+#: 5 % of the surface held 81 % of the squared error). Personalised open-mouth RMS with
+#: landmarks, threshold 3 / 6 / 10 mm: 0.83 / 0.61 / 0.55 mm; the other scans and the
+#: held-out tracking moved by at most 0.01 mm.
+RESIDUAL_MAX_DISTANCE_MM = 10.0
+
 #: A scan is an expression scan (it informs the correctives) when a weight exceeds this.
 MIN_EXPRESSION_WEIGHT = 0.05
 
@@ -50,7 +66,8 @@ def unit_support(basis: np.ndarray, *, fraction: float = SUPPORT_FRACTION) -> np
 
 
 def expression_correctives(residuals: np.ndarray, expressions: np.ndarray, *,
-                           ridge: float = CORRECTIVE_RIDGE) -> np.ndarray:
+                           ridge: float = CORRECTIVE_RIDGE,
+                           support: np.ndarray | None = None) -> np.ndarray:
     """The expression-basis corrections ``ΔV`` that explain the scans' residuals.
 
     Parameters
@@ -61,6 +78,12 @@ def expression_correctives(residuals: np.ndarray, expressions: np.ndarray, *,
         The scans' fitted weights.
     ridge : float, keyword-only
         ``λ`` (see the module docstring); must be positive.
+    support : (N, n_ex) bool, keyword-only, optional
+        Where each unit may be corrected (:func:`unit_support`). The residual at a vertex
+        is shared among the units that move that vertex only (one small ridge problem
+        per vertex): masking a solution for all units afterwards would throw away the
+        share of units that do not move it (a jaw residual given to a brow unit).
+        Default: every unit everywhere.
 
     Returns
     -------
@@ -75,9 +98,19 @@ def expression_correctives(residuals: np.ndarray, expressions: np.ndarray, *,
     if not ridge > 0:
         raise ValueError(f"ridge must be positive, got {ridge}")
     k, n, _ = residuals.shape
-    gram = psi @ psi.T + ridge * np.eye(k)
-    shares = psi.T @ np.linalg.solve(gram, residuals.reshape(k, -1))   # (n_ex, 3N)
-    return shares.reshape(-1, n, 3).transpose(1, 2, 0)
+    if support is None:
+        gram = psi @ psi.T + ridge * np.eye(k)
+        shares = psi.T @ np.linalg.solve(gram, residuals.reshape(k, -1))   # (n_ex, 3N)
+        return shares.reshape(-1, n, 3).transpose(1, 2, 0)
+    mask = np.asarray(support, dtype=bool)
+    if mask.shape != (n, psi.shape[1]):
+        raise ValueError(f"support must be (N, n_ex) = ({n}, {psi.shape[1]}), got {mask.shape}")
+    # per vertex i, with Ψ_i = Ψ restricted to the units supporting i (K × n_ex, zeros
+    # elsewhere): ΔV_i = Ψ_iᵀ (Ψ_i Ψ_iᵀ + λ I)⁻¹ R_i, the minimum-norm ridge solution
+    gram = np.einsum("kj,ij,lj->ikl", psi, mask.astype(np.float64), psi)   # (N, K, K)
+    gram += ridge * np.eye(k)
+    solved = np.linalg.solve(gram, residuals.transpose(1, 0, 2))          # (N, K, 3)
+    return np.einsum("kj,ij,ikc->icj", psi, mask.astype(np.float64), solved)
 
 
 def with_expression_correctives(model: FaceModel, fine: FaceModel, fitter: PassFitter,
@@ -97,14 +130,15 @@ def with_expression_correctives(model: FaceModel, fine: FaceModel, fitter: PassF
     if not expressive or not hasattr(model, "with_expression_basis"):
         return fine
     fields = fitter.residual_fields(identity, offsets, expressive,
-                                    landmark_weight=landmark_weight)
+                                    landmark_weight=landmark_weight,
+                                    max_distance=RESIDUAL_MAX_DISTANCE_MM)
     n = model.n_vertices
     residuals = fields[:, :n, None] * fitter.directions[None, :n]
-    delta = expression_correctives(residuals, np.stack([fitter.states[k].expression
-                                                        for k in expressive]))
-    log.info("expression correctives from %d scans: up to %.2f mm per unit", len(expressive),
-             float(np.linalg.norm(delta, axis=1).max(initial=0.0)))
     # a unit's correction stays where the unit moves the face: the residual a smile leaves
     # on the forehead is not the smile's (and zeros keep the model file small)
-    delta *= unit_support(model.expression_basis)[:, None, :]
+    delta = expression_correctives(residuals, np.stack([fitter.states[k].expression
+                                                        for k in expressive]),
+                                   support=unit_support(model.expression_basis))
+    log.info("expression correctives from %d scans: up to %.2f mm per unit", len(expressive),
+             float(np.linalg.norm(delta, axis=1).max(initial=0.0)))
     return model.with_expression_basis(model.expression_basis + delta).subdivided(subdivide)

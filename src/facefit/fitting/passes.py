@@ -345,12 +345,13 @@ class PassFitter:
         return identity, offsets
 
     def residual_fields(self, identity: np.ndarray, offsets: np.ndarray, scans: list[int], *,
-                        landmark_weight: float) -> np.ndarray:
+                        landmark_weight: float, max_distance: float) -> np.ndarray:
         """For the states ``scans`` (indices), what the fit still misses: ``(K, N)`` offsets
         (mm) along :attr:`directions` that would fit each scan alone on top of the current
         fit (``offsets``, ``(N,)``, included), under a smooth (quadratic Laplacian) prior.
 
-        Correspondences at the pass's final threshold, as its last iteration had them.
+        Correspondences within ``max_distance`` (mm; never below the pass's final
+        threshold), with the pass's normal and border checks.
         """
         o = self.options
         n = self.model.n_vertices
@@ -361,7 +362,7 @@ class PassFitter:
         for state in (self.states[k] for k in scans):
             samples = CoverageSamples.from_scan(state.scan, state.pose, self.coverage_box)
             data = self.scan_data(state, samples, identity, self._offsets(offsets),
-                                  max_distance=o.max_distance[1],
+                                  max_distance=max(max_distance, o.max_distance[1]),
                                   landmark_weight=landmark_weight)
             fields.append(normal_offset_step([data], self.operator, self.directions,
                                              np.zeros(n), regularizer_weights=omega,

@@ -276,9 +276,10 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
         if folder is not None:
             for person in todo:
                 row = rows[person.name]
-                report = None if row["status"] != "interrupted" else finished_report(
-                    out / person.name, person, model_name=face_model.name, options=options,
-                    strict=strict)
+                if row["status"] != "interrupted":
+                    continue
+                report = finished_report(out / person.name, person, model_name=face_model.name,
+                                         options=options, strict=strict)
                 if report is not None:
                     row.update(headline_metrics(report), status="done")
             folder.write(table(), finished=False)

@@ -98,19 +98,16 @@ def expression_correctives(residuals: np.ndarray, expressions: np.ndarray, *,
     if not ridge > 0:
         raise ValueError(f"ridge must be positive, got {ridge}")
     k, n, _ = residuals.shape
-    if support is None:
-        gram = psi @ psi.T + ridge * np.eye(k)
-        shares = psi.T @ np.linalg.solve(gram, residuals.reshape(k, -1))   # (n_ex, 3N)
-        return shares.reshape(-1, n, 3).transpose(1, 2, 0)
-    mask = np.asarray(support, dtype=bool)
-    if mask.shape != (n, psi.shape[1]):
-        raise ValueError(f"support must be (N, n_ex) = ({n}, {psi.shape[1]}), got {mask.shape}")
+    units = psi.shape[1]
+    mask = np.ones((n, units)) if support is None else np.asarray(support, dtype=bool)
+    if mask.shape != (n, units):
+        raise ValueError(f"support must be (N, n_ex) = ({n}, {units}), got {mask.shape}")
+    mask = mask.astype(np.float64)
     # per vertex i, with Ψ_i = Ψ restricted to the units supporting i (K × n_ex, zeros
     # elsewhere): ΔV_i = Ψ_iᵀ (Ψ_i Ψ_iᵀ + λ I)⁻¹ R_i, the minimum-norm ridge solution
-    gram = np.einsum("kj,ij,lj->ikl", psi, mask.astype(np.float64), psi)   # (N, K, K)
-    gram += ridge * np.eye(k)
-    solved = np.linalg.solve(gram, residuals.transpose(1, 0, 2))          # (N, K, 3)
-    return np.einsum("kj,ij,ikc->icj", psi, mask.astype(np.float64), solved)
+    gram = np.einsum("kj,ij,lj->ikl", psi, mask, psi) + ridge * np.eye(k)   # (N, K, K)
+    solved = np.linalg.solve(gram, residuals.transpose(1, 0, 2))           # (N, K, 3)
+    return np.einsum("kj,ij,ikc->icj", psi, mask, solved)
 
 
 def with_expression_correctives(model: FaceModel, fine: FaceModel, fitter: PassFitter,

@@ -57,6 +57,7 @@ def test_verbose_shows_facefit_debug_but_not_other_libraries():
 @pytest.mark.parametrize(("args", "message"), [
     (["personalize", "missing.ply", "-o", "OUT", "--subdivide", "-1"], "--subdivide"),
     (["personalize", "missing.ply", "-o", "OUT", "--units", "inch"], "--units"),
+    (["personalize", "missing.ply", "-o", "OUT", "--jobs", "0"], "--jobs"),
     (["track", "missing.ply", "--model", "missing.npz", "-o", "OUT", "--units", "inch"],
      "--units"),
     (["animate", "-m", "missing.npz", "-w", "missing.csv", "-o", "OUT.glb", "--fps", "0"],

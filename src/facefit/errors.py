@@ -29,6 +29,9 @@ class FileFormatError(FacefitError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):  # pickled by its arguments (e.g. back from a worker process)
+        return type(self), (self.path, self.problem)
+
 
 class InvalidInputError(FacefitError, ValueError):
     """An argument has the wrong shape, type or value."""

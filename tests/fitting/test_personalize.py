@@ -147,10 +147,19 @@ def test_poses_and_expressions_are_recovered(fitted):
     np.testing.assert_allclose(fitted.expressions, EXPRESSIONS, atol=0.2)
 
 
-def test_automatic_alignment_path(model):
-    # A milder identity: the automatic alignment starts from the model's mean shape.
-    person = make_person(model, identity_scale=0.5)
-    result = personalize(model, person["scans"])
+@pytest.fixture(scope="module")
+def mild_person(model):
+    """A milder identity: the automatic alignment starts from the model's mean shape."""
+    return make_person(model, identity_scale=0.5)
+
+
+@pytest.fixture(scope="module")
+def automatic(model, mild_person):
+    return personalize(model, mild_person["scans"], jobs=2)
+
+
+def test_automatic_alignment_path(model, mild_person, automatic):
+    person, result = mild_person, automatic
     for k in range(3):
         generic = distance_summary(central_errors(model, person, result, k, "generic"))
         personal = distance_summary(central_errors(model, person, result, k, "personalized"))
@@ -159,6 +168,15 @@ def test_automatic_alignment_path(model):
         assert personal["rms"] < 0.5
         assert generic["rms"] / personal["rms"] > 1.3
         assert rotation_angle_deg(result.poses[k], POSES[k]) < 5.0
+
+
+def test_alignment_in_worker_processes_is_the_same_as_here(model, mild_person, automatic):
+    # each scan's search is deterministic: two processes must find exactly what one does
+    here = personalize(model, mild_person["scans"], jobs=1)
+    for a, b in zip(automatic.poses, here.poses, strict=True):
+        np.testing.assert_array_equal(a.matrix, b.matrix)
+    np.testing.assert_array_equal(automatic.identity, here.identity)
+    np.testing.assert_array_equal(automatic.offsets, here.offsets)
 
 
 def test_masked_region_gets_no_data_weight(model):

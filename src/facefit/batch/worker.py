@@ -191,8 +191,9 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
         check_subdivision(face_model, opts.subdivide)
         marks = list(person.landmarks) if person.landmarks is not None else None
         with threadpool_limits(limits=1):
+            # one process per person: the batch already keeps every core busy
             result = personalize(face_model, list(person.scans), marks, units=person.units,
-                                 neutral=person.neutral, **options)
+                                 neutral=person.neutral, jobs=1, **options)
             if strict and result.warnings:
                 raise FittingError(f"strict: {len(result.warnings)} implausible fit(s), "
                                    f"nothing written; first: {result.warnings[0]}")

@@ -34,7 +34,7 @@ from facefit.errors import FacefitError, FittingError
 def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path] | None,
                         units: str, out_dir: Path, *, overwrite: bool = False,
                         started: float | None = None, neutral: str | None = "auto",
-                        strict: bool = False, **options) -> Path:
+                        strict: bool = False, jobs: int | None = None, **options) -> Path:
     """Load, personalise and write ``out_dir`` (shared by ``personalize`` and ``demo``).
 
     ``started`` (``time.perf_counter()`` at the command's start) makes the printed time the
@@ -61,7 +61,7 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     marks = _landmark_list(landmarks, len(scans))
     with _Progress() as progress:
         result = personalize(model, [str(s) for s in scans], marks, units=units,
-                             neutral=neutral, progress=progress, **options)
+                             neutral=neutral, progress=progress, jobs=jobs, **options)
         if strict and result.warnings:
             raise FittingError(f"--strict: {len(result.warnings)} implausible fit(s), nothing "
                                f"written; first: {result.warnings[0]}")
@@ -99,6 +99,9 @@ def personalize_command(
     subdivide: PersonalizeSubdivide = 1,
     neutral: NeutralScan = "auto",
     strict: Strict = False,
+    jobs: Annotated[int | None, typer.Option(
+        help="Processes aligning scans without landmarks (default: one per core).",
+        show_default=False)] = None,
     overwrite: Overwrite = False,
     verbose: Verbose = False,
 ) -> None:
@@ -107,6 +110,8 @@ def personalize_command(
     _setup_logging(verbose)
     if subdivide < 0:
         raise FacefitError(f"--subdivide must be 0 or more levels, got {subdivide}")
+    if jobs is not None and jobs < 1:
+        raise FacefitError(f"--jobs must be 1 or more, got {jobs}")
     run_personalization(model, scans, landmarks, units, output, overwrite=overwrite,
-                        started=started, subdivide=subdivide,
+                        started=started, subdivide=subdivide, jobs=jobs,
                         neutral=None if neutral.lower() == "none" else neutral, strict=strict)

@@ -30,6 +30,7 @@ from os import PathLike
 import numpy as np
 
 from facefit._options import KeywordOptions
+from facefit._parallel import fork_map
 from facefit._runtime import with_fitting_runtime
 from facefit.errors import InvalidInputError
 from facefit.fitting.checks import check_face_overlap, check_face_shape, fit_warnings
@@ -299,7 +300,8 @@ def _face_candidates(model: FaceModel, candidates: np.ndarray) -> np.ndarray:
 def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | PathLike],
                 landmarks: Sequence | None = None, *, units: str = "auto",
                 neutral: int | str | PathLike | None = "auto",
-                progress: ProgressCallback | None = None, **options) -> PersonalizationResult:
+                progress: ProgressCallback | None = None, jobs: int | None = None,
+                **options) -> PersonalizationResult:
     """Personalise ``model`` to K scans of one person (two-pass fit).
 
     Parameters
@@ -322,6 +324,10 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         do), or ``None``.
     progress : callable, optional
         ``progress(stage, done, total)`` after every outer iteration.
+    jobs : int, optional
+        Processes for the automatic alignment of scans without landmarks (each scan's
+        search is independent): default one per available core; 1 keeps all work in this
+        process (a batch that already runs one person per core).
     **options
         Fields of :class:`PersonalizeOptions`.
 
@@ -348,10 +354,20 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     timings["load"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    if progress:
+        progress("align", 0, len(inputs))
+    unmarked = [item for item in inputs if item.landmarks is None]
+    settings = _frame_settings(opts)
+
+    def aligned(n: int) -> None:
+        if progress:
+            progress("align", len(inputs) - len(unmarked) + n, len(inputs))
+
+    # each scan's search is independent and mostly libigl queries, which hold the GIL
+    searched = iter(fork_map(lambda item: judged_automatic_pose(model, item, settings),
+                             unmarked, jobs=jobs, done=aligned))
     states = []
     for k, item in enumerate(inputs):
-        if progress:
-            progress("align", k, len(inputs))
         state = ScanState(item.name, item.scan, item.index, None, None, None, None,
                           model.expression_vector(), neutral=k == neutral_k)
         if item.landmarks is not None:
@@ -359,7 +375,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                 model, item.landmarks)
             state.pose = landmark_pose(model, item.landmarks, with_scale=opts.fit_scale)
         else:
-            state.pose = judged_automatic_pose(model, item, _frame_settings(opts))
+            state.pose = next(searched)
         # the fit may correct the initial scale, not shrink the model onto a patch of the scan
         state.scale_bounds = (state.pose.scale / SCALE_FREEDOM, state.pose.scale * SCALE_FREEDOM)
         states.append(state)

@@ -1,0 +1,88 @@
+"""Per-scan work on forked worker processes (facefit._parallel)."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+import pytest
+
+from facefit._parallel import fork_map, resolve_jobs
+from facefit.errors import FileFormatError, InvalidInputError
+
+PARENT = os.getpid()
+
+
+class Unpicklable:
+    """Workers inherit what ``func`` uses: this is never sent to them."""
+
+    def __init__(self, scale):
+        self.scale = scale
+        self.handle = lambda x: x  # lambdas do not pickle
+
+    def __reduce__(self):
+        raise TypeError("not picklable")
+
+
+def test_results_come_back_in_order_from_other_processes():
+    state = Unpicklable(3.0)
+    items = list(range(7))
+    results = fork_map(lambda i: (os.getpid(), state.scale * np.full(2, i)), items, jobs=2)
+    assert [r[1].tolist() for r in results] == [[3.0 * i] * 2 for i in items]
+    assert {r[0] for r in results} - {PARENT}  # the work ran in worker processes
+    assert PARENT not in {r[0] for r in results}
+
+
+def test_one_job_or_one_item_runs_here():
+    assert fork_map(lambda i: os.getpid(), [0, 1], jobs=1) == [PARENT, PARENT]
+    assert fork_map(lambda i: os.getpid(), [0], jobs=4) == [PARENT]
+    assert fork_map(lambda i: i, [], jobs=2) == []
+
+
+def test_a_worker_error_is_raised_here_with_its_file_and_problem():
+    def load(i):
+        if i == 2:
+            raise FileFormatError(f"scan{i}.ply", "truncated")
+        return i
+
+    with pytest.raises(FileFormatError, match=r"^scan2\.ply: truncated$") as caught:
+        fork_map(load, range(4), jobs=2)
+    assert (caught.value.path, caught.value.problem) == ("scan2.ply", "truncated")
+
+
+def test_worker_log_records_reach_this_process(caplog):
+    logger = logging.getLogger("facefit.test_parallel")
+
+    def work(i):
+        logger.info("item %d in %s", i, "worker" if os.getpid() != PARENT else "parent")
+        return i
+
+    with caplog.at_level(logging.INFO, logger="facefit.test_parallel"):
+        fork_map(work, range(3), jobs=2)
+    assert [r.getMessage() for r in caplog.records] == [f"item {i} in worker" for i in range(3)]
+
+
+def test_a_dead_worker_makes_the_rest_run_here(caplog):
+    def fragile(i):
+        if i == 1 and os.getpid() != PARENT:
+            os._exit(9)  # as if killed for memory
+        return i * i
+
+    done = []
+    with caplog.at_level(logging.WARNING, logger="facefit._parallel"):
+        assert fork_map(fragile, range(4), jobs=2, done=done.append) == [0, 1, 4, 9]
+    assert "worker process died" in caplog.text
+    assert done == [1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
+def test_jobs_must_be_a_positive_integer(jobs):
+    with pytest.raises(InvalidInputError, match="jobs must be a positive integer"):
+        resolve_jobs(jobs, 3)
+
+
+def test_jobs_are_capped_by_the_tasks():
+    assert resolve_jobs(8, 3) == 3
+    assert resolve_jobs(None, 1) == 1
+    assert 1 <= resolve_jobs(None, 100) <= os.cpu_count()

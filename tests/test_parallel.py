@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from facefit._parallel import fork_map, resolve_jobs
+from facefit._parallel import ForkedPool, fork_map, resolve_jobs
 from facefit.errors import FileFormatError, InvalidInputError
 
 PARENT = os.getpid()
@@ -86,3 +86,22 @@ def test_jobs_are_capped_by_the_tasks():
     assert resolve_jobs(8, 3) == 3
     assert resolve_jobs(None, 1) == 1
     assert 1 <= resolve_jobs(None, 100) <= os.cpu_count()
+
+
+def test_a_pool_keeps_its_workers_and_what_they_inherited():
+    table = {"offset": 10.0}
+    pool = ForkedPool(lambda x: (os.getpid(), table["offset"] + x), 2, tasks=4)
+    with pool:
+        table["offset"] = -1.0  # after the fork: the workers keep what they inherited
+        first = pool.map([1.0, 2.0, 3.0, 4.0])
+        second = pool.map(np.arange(4.0))
+    assert [r[1] for r in first] == [11.0, 12.0, 13.0, 14.0]
+    assert [r[1] for r in second] == [10.0, 11.0, 12.0, 13.0]
+    workers = {r[0] for r in first + second}
+    assert PARENT not in workers and len(workers) <= 2  # the same two processes throughout
+    assert pool.map([5.0]) == [(PARENT, 4.0)]  # closed: runs here, with this process's state
+
+
+def test_a_pool_of_one_job_runs_here():
+    with ForkedPool(lambda x: os.getpid(), 1) as pool:
+        assert pool.map([0, 1]) == [PARENT, PARENT]

@@ -1,8 +1,9 @@
 """Independent per-scan work on several cores: forked worker processes.
 
-libigl's closest-point queries, which most of a scan's automatic alignment is made of, hold
-the GIL, so threads do not overlap them; forked processes do, and inherit the loaded model,
-scans and their indices without pickling them. Each task returns a small answer (a pose).
+libigl's closest-point queries, which most of a scan's automatic alignment and of every
+outer iteration's correspondences are made of, hold the GIL, so threads do not overlap
+them; forked processes do, and inherit the loaded model, scans and their indices without
+pickling them. Tasks send small arrays (a pose, a scan's correspondences) back.
 
 Workers ignore Ctrl-C (the parent handles it and stops them), send their log records back
 to the parent (which emits them through its own handlers, so a progress display is never
@@ -11,6 +12,7 @@ written to from two processes) and start with the parent's BLAS thread limit.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import multiprocessing
 import os
@@ -22,15 +24,16 @@ from typing import TypeVar
 
 from facefit.errors import InvalidInputError
 
-__all__ = ["available_cores", "fork_map", "resolve_jobs"]
+__all__ = ["ForkedPool", "available_cores", "fork_map", "resolve_jobs"]
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 R = TypeVar("R")
 
-#: What the workers run: ``(func, items)``, set just before they are forked.
-_PENDING: tuple[Callable, Sequence] | None = None
+#: What each pool's workers run, by pool token; set before the pool forks its workers.
+_FUNCS: dict[int, Callable] = {}
+_TOKENS = itertools.count()
 
 
 def available_cores() -> int:
@@ -83,12 +86,105 @@ def _start_worker() -> None:
     logging.getLogger().addHandler(_HANDLER)
 
 
-def _run(i: int):
-    func, items = _PENDING
+def _run(token: int, payload):
     try:
-        return func(items[i]), _HANDLER.records
+        return _FUNCS[token](payload), _HANDLER.records
     finally:
         _HANDLER.records = []
+
+
+def _nothing(_) -> None:
+    return None
+
+
+def _can_fork() -> bool:
+    return ("fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon)  # daemons may not have children
+
+
+class ForkedPool:
+    """Worker processes forked when the pool opens, that run ``func(payload)`` for the
+    payloads of every :meth:`map`: ``func`` and whatever it uses are inherited as they are
+    at that moment (so open the pool once the shared state is ready); payloads and results
+    travel pickled, so keep them to small arrays.
+
+    With ``jobs`` 1, where the OS cannot fork, or in a daemonic process (which may not start
+    others), :meth:`map` runs ``func`` in this process. Use as a context manager.
+
+    Parameters
+    ----------
+    func : callable
+        Called with one payload (in a worker); its result must be picklable.
+    jobs : int, optional
+        Worker processes; default one per available core, never more than ``tasks``
+        (see :func:`resolve_jobs`).
+    tasks : int, optional
+        Payloads per :meth:`map` (more workers would idle).
+    """
+
+    def __init__(self, func: Callable, jobs: int | None = None, *,
+                 tasks: int | None = None) -> None:
+        self.func = func
+        self.jobs = resolve_jobs(jobs, available_cores() if tasks is None else tasks)
+        self._executor: ProcessPoolExecutor | None = None
+        if self.jobs > 1 and _can_fork():
+            self._token = next(_TOKENS)
+            _FUNCS[self._token] = func
+            self._executor = ProcessPoolExecutor(
+                self.jobs, mp_context=multiprocessing.get_context("fork"),
+                initializer=_start_worker)
+            try:  # a fork start method starts every worker at the first task: now
+                self._executor.submit(_nothing, None).result()
+            finally:
+                del _FUNCS[self._token]
+
+    def map(self, payloads: Sequence, *, done: Callable[[int], None] | None = None) -> list:
+        """``[func(p) for p in payloads]``, in the workers, results in order.
+
+        A worker's exception is raised here (the first one in payload order). A worker
+        that dies (killed, out of memory) makes this and every later call run here, with a
+        warning. ``done(n)`` is called after each finished payload, ``n`` so far.
+        """
+        payloads = list(payloads)
+        results: list = []
+        if self._executor is not None:
+            try:
+                futures = [self._executor.submit(_run, self._token, p) for p in payloads]
+                for future in futures:
+                    result, records = future.result()
+                    for record in records:
+                        logging.getLogger(record.name).handle(record)
+                    results.append(result)
+                    if done:
+                        done(len(results))
+            except BrokenProcessPool:
+                self.close()
+                log.warning("a worker process died; running the remaining %d tasks here",
+                            len(payloads) - len(results))
+            except BaseException:
+                self.close()
+                raise
+        for payload in payloads[len(results):]:
+            results.append(self.func(payload))
+            if done:
+                done(len(results))
+        return results
+
+    def close(self) -> None:
+        """Stop the workers now (those busy with a task too, which ignore Ctrl-C)."""
+        executor, self._executor = self._executor, None
+        if executor is None:
+            return
+        for process in list((getattr(executor, "_processes", None) or {}).values()):
+            if process.is_alive():
+                process.terminate()
+        executor.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> ForkedPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = None,
@@ -96,10 +192,9 @@ def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = N
     """``[func(item) for item in items]``, spread over forked worker processes.
 
     Runs in this process when one job suffices (``jobs`` 1, one item, one core), where
-    the OS cannot fork, or in a daemonic process (which may not start others). A worker's
-    exception is raised here, as if ``func`` had raised it (the first one in item order); a
-    worker that dies (killed, out of memory) makes the remaining items run here instead,
-    with a warning.
+    the OS cannot fork, or in a daemonic process. A worker's exception is raised here, as
+    if ``func`` had raised it (the first one in item order); a worker that dies (killed,
+    out of memory) makes the remaining items run here instead, with a warning.
 
     Parameters
     ----------
@@ -118,52 +213,6 @@ def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = N
     list
         The results, in the order of ``items``.
     """
-    global _PENDING
     items = list(items)
-    n_jobs = resolve_jobs(jobs, len(items))
-    if (n_jobs == 1 or "fork" not in multiprocessing.get_all_start_methods()
-            or multiprocessing.current_process().daemon):  # daemons may not have children
-        return _in_process(func, items, done, start=0, results=[])
-    _PENDING = (func, items)
-    results: list = [None] * len(items)
-    finished = 0
-    executor = ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("fork"),
-                                   initializer=_start_worker)
-    try:
-        futures = [executor.submit(_run, i) for i in range(len(items))]
-        for i, future in enumerate(futures):
-            results[i], records = future.result()
-            for record in records:
-                logging.getLogger(record.name).handle(record)
-            finished += 1
-            if done:
-                done(finished)
-    except BrokenProcessPool:
-        _stop(executor)
-        log.warning("a worker process died; running the remaining %d tasks here",
-                    len(items) - finished)
-        return _in_process(func, items, done, start=finished, results=results[:finished])
-    except BaseException:
-        _stop(executor)
-        raise
-    finally:
-        _PENDING = None
-    executor.shutdown(wait=True)
-    return results
-
-
-def _in_process(func, items, done, *, start: int, results: list) -> list:
-    for i in range(start, len(items)):
-        results.append(func(items[i]))
-        if done:
-            done(i + 1)
-    return results
-
-
-def _stop(executor: ProcessPoolExecutor) -> None:
-    """Shut the pool down now: after an error or Ctrl-C its workers (which ignore SIGINT)
-    would otherwise finish their current task and the queued ones first."""
-    for process in list((getattr(executor, "_processes", None) or {}).values()):
-        if process.is_alive():
-            process.terminate()
-    executor.shutdown(wait=True, cancel_futures=True)
+    with ForkedPool(lambda i: func(items[i]), jobs, tasks=len(items)) as pool:
+        return pool.map(range(len(items)), done=done)

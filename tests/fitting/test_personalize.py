@@ -171,7 +171,8 @@ def test_automatic_alignment_path(model, mild_person, automatic):
 
 
 def test_alignment_in_worker_processes_is_the_same_as_here(model, mild_person, automatic):
-    # each scan's search is deterministic: two processes must find exactly what one does
+    # alignment and correspondences per scan in two worker processes: exactly what one
+    # process finds
     here = personalize(model, mild_person["scans"], jobs=1)
     for a, b in zip(automatic.poses, here.poses, strict=True):
         np.testing.assert_array_equal(a.matrix, b.matrix)

@@ -13,12 +13,14 @@ into the same rows, landmark point pairs) and takes the joint Gauss–Newton ste
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from facefit._parallel import ForkedPool
 from facefit.errors import FittingError
 from facefit.fitting.correspondences import (
     Correspondences,
@@ -183,6 +185,8 @@ class PassFitter:
         self.pairs = exclusive_pairs(self.source.expression_names)
         self.directions: np.ndarray | None = None
         self.fixed_identity = False
+        #: Worker processes for the scans' correspondences (None: one per core).
+        self.jobs: int | None = None
         self.history: list[dict] = []
         self._constant_jacobians: Jacobians | None = None
 
@@ -287,19 +291,43 @@ class PassFitter:
 
         Returns ``(identity, offsets)``.
         """
-        o = self.options
         # drawn for the poses at the start of the run (a re-aligned scan gets new samples)
         coverage = [CoverageSamples.from_scan(s.scan, s.pose, self.coverage_box)
                     for s in self.states]
+        # the scans' correspondences are independent: workers forked now (inheriting the
+        # pass, its scans and their indices) find them for one scan each at a time
+        pool = ForkedPool(functools.partial(self._scan_task, coverage), self.jobs,
+                          tasks=len(self.states))
+        with pool:
+            return self._run(pool, identity, offsets, iterations=iterations,
+                             landmark_schedule=landmark_schedule, label=label)
+
+    def _scan_task(self, coverage: list[CoverageSamples], task: tuple
+                   ) -> tuple[ScanData, Correspondences]:
+        """One scan's :meth:`scan_data` for ``task`` = ``(k, identity, offsets, pose,
+        expression, keywords)``; without Jacobians (the caller has them), with the
+        correspondences (its ``state.last``)."""
+        k, identity, offsets, pose, expression, keywords = task
+        state = dataclasses.replace(self.states[k], pose=pose, expression=expression)
+        data = self.scan_data(state, coverage[k], identity, self._offsets(offsets), **keywords)
+        data.jacobians = None
+        return data, state.last
+
+    def _run(self, pool: ForkedPool, identity: np.ndarray, offsets: np.ndarray | None, *,
+             iterations: int, landmark_schedule: Callable[[int], float], label: str):
+        o = self.options
         for it in range(iterations):
             max_distance = annealed(*o.max_distance, it, iterations)
-            lm_weight = landmark_schedule(it)
-            robust = None if offsets is not None else annealed(
-                *o.robust_scale, it, iterations)
-            data = [self.scan_data(state, samples, identity, self._offsets(offsets),
-                                   max_distance=max_distance, landmark_weight=lm_weight,
-                                   robust_scale=robust)
-                    for state, samples in zip(self.states, coverage, strict=True)]
+            keywords = {"max_distance": max_distance, "landmark_weight": landmark_schedule(it),
+                        "robust_scale": None if offsets is not None else annealed(
+                            *o.robust_scale, it, iterations)}
+            found = pool.map([(k, identity, offsets, state.pose, state.expression, keywords)
+                              for k, state in enumerate(self.states)])
+            data = []
+            for state, (scan_data, correspondences) in zip(self.states, found, strict=True):
+                state.last = correspondences
+                scan_data.jacobians = self.jacobians(identity, state.expression)
+                data.append(scan_data)
             if offsets is not None:
                 # U* first, on the same correspondences; the joint step then sees it
                 # IRLS weights of Φ(L U*), once per scan as in the paper's Σ_k

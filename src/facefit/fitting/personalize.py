@@ -325,9 +325,10 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     progress : callable, optional
         ``progress(stage, done, total)`` after every outer iteration.
     jobs : int, optional
-        Processes for the automatic alignment of scans without landmarks (each scan's
-        search is independent): default one per available core; 1 keeps all work in this
-        process (a batch that already runs one person per core).
+        Processes for the work that is independent per scan (the automatic alignment of
+        scans without landmarks, every outer iteration's correspondences): default one
+        per available core; 1 keeps all work in this process (a batch that already runs
+        one person per core).
     **options
         Fields of :class:`PersonalizeOptions`.
 
@@ -384,6 +385,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     # Pass 1: identity and expressions on the generic model.
     t0 = time.perf_counter()
     fitter = PassFitter(model, states, opts, progress)
+    fitter.jobs = jobs
     anchored = all(s.landmarks is not None for s in states)
     n1 = opts.pass1_iterations if anchored else opts.unanchored_iterations
 
@@ -407,6 +409,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     # Pass 2: jointly with the shared offsets U*, on the (subdivided) model.
     t0 = time.perf_counter()
     fitter2 = PassFitter(model, states, opts, progress, subdivide=opts.subdivide)
+    fitter2.jobs = jobs
     fine = fitter2.model
     resolution = fine.n_vertices / model.n_vertices
     fitter2.fixed_identity = not opts.pass2_identity

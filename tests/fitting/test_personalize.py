@@ -178,6 +178,9 @@ def test_alignment_in_worker_processes_is_the_same_as_here(model, mild_person, a
         np.testing.assert_array_equal(a.matrix, b.matrix)
     np.testing.assert_array_equal(automatic.identity, here.identity)
     np.testing.assert_array_equal(automatic.offsets, here.offsets)
+    # the expression correctives, and every metric of the report
+    np.testing.assert_array_equal(automatic.model.expression_basis, here.model.expression_basis)
+    assert [f.metrics for f in automatic.fits] == [f.metrics for f in here.fits]
 
 
 def test_masked_region_gets_no_data_weight(model):

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from facefit._parallel import ForkedPool
+from facefit._parallel import ForkedPool, fork_map
 from facefit.errors import FittingError
 from facefit.fitting.correspondences import (
     Correspondences,
@@ -386,16 +386,17 @@ class PassFitter:
         # the Charbonnier weight at zero detail: the quadratic, smoothest limit
         omega = 0.5 * o.regularizer_weight * charbonnier_weights(np.zeros((n, 3)),
                                                                  o.charbonnier_epsilon)
-        fields = []
-        for state in (self.states[k] for k in scans):
+
+        def field(k: int) -> np.ndarray:
+            state = dataclasses.replace(self.states[k])  # its `last` stays the pass's
             samples = CoverageSamples.from_scan(state.scan, state.pose, self.coverage_box)
             data = self.scan_data(state, samples, identity, self._offsets(offsets),
                                   max_distance=max(max_distance, o.max_distance[1]),
                                   landmark_weight=landmark_weight)
-            fields.append(normal_offset_step([data], self.operator, self.directions,
-                                             np.zeros(n), regularizer_weights=omega,
-                                             offset_weight=o.offset_weight))
-        return np.stack(fields)
+            return normal_offset_step([data], self.operator, self.directions, np.zeros(n),
+                                      regularizer_weights=omega, offset_weight=o.offset_weight)
+
+        return np.stack(fork_map(field, scans, jobs=self.jobs))
 
     def _offsets(self, offsets: np.ndarray | None) -> np.ndarray | None:
         """``U*`` ``(N, 3)`` from the scalar offsets along :attr:`directions`."""

@@ -439,31 +439,48 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     fits = []
     warnings: list[str] = []
     face = _face_candidates(model, fitter.candidates)
+    instances = [fine.instance(identity, s.expression) + offsets for s in states]
+
+    def distances(k: int) -> tuple[np.ndarray, np.ndarray, dict, dict]:
+        """Scan k's per-vertex fit → scan distances of both fits and their scan → fit
+        summaries (a scan's are independent of the others': computed on every core)."""
+        state, (g_pose, _, g_vertices) = states[k], generic[k]
+        g_errors = fit_to_scan_distances(state.index, g_pose.apply(g_vertices),
+                                         fitter.candidates)
+        p_errors = fit_to_scan_distances(state.index, state.pose.apply(instances[k]),
+                                         fitter2.candidates)
+        return (g_errors, p_errors,
+                distance_summary(scan_to_fit_distances(state.scan, g_pose.apply(g_vertices),
+                                                       model.faces)),
+                distance_summary(scan_to_fit_distances(state.scan,
+                                                       state.pose.apply(instances[k]),
+                                                       fine.faces)))
+
+    def measured_one(n: int) -> None:
+        if progress:
+            progress("metrics", n, len(states))
+
+    measured_one(0)
+    measured = fork_map(distances, range(len(states)), jobs=jobs, done=measured_one)
     for k, (state, (g_pose, g_expr, g_vertices)) in enumerate(zip(states, generic,
                                                                     strict=True)):
-        if progress:
-            progress("metrics", k, len(states))
-        p_vertices = fine.instance(identity, state.expression) + offsets
+        p_vertices = instances[k]
         given = inputs[k].landmarks
         fit = ScanFit(state.name, state.scan, state.pose, state.expression.copy(), g_pose,
                       g_expr, g_vertices, p_vertices,
                       landmarks=None if given is None else full_landmarks(given))
-        fit.generic_errors = fit_to_scan_distances(state.index, g_pose.apply(g_vertices),
-                                                   fitter.candidates)
-        fit.personalized_errors = fit_to_scan_distances(
-            state.index, state.pose.apply(p_vertices), fitter2.candidates)
+        fit.generic_errors, fit.personalized_errors, g_scan_to_fit, p_scan_to_fit = \
+            measured[k]
         # like for like: the model's own vertices that both fits put on the scan
         common = (np.isfinite(fit.generic_errors)
                   & np.isfinite(fit.personalized_errors[: model.n_vertices]))
-        for label, pose, vertices, faces, errors in (
-                ("generic", g_pose, g_vertices, model.faces, fit.generic_errors),
-                ("personalized", state.pose, p_vertices, fine.faces,
-                 fit.personalized_errors)):
-            fit.metrics[label] = {
-                "fit_to_scan": distance_summary(errors[: model.n_vertices][common]),
-                "scan_to_fit": distance_summary(scan_to_fit_distances(
-                    state.scan, pose.apply(vertices), faces)),
-            }
+        fit.metrics["generic"] = {
+            "fit_to_scan": distance_summary(fit.generic_errors[: model.n_vertices][common]),
+            "scan_to_fit": g_scan_to_fit}
+        fit.metrics["personalized"] = {
+            "fit_to_scan": distance_summary(
+                fit.personalized_errors[: model.n_vertices][common]),
+            "scan_to_fit": p_scan_to_fit}
         coverage = float(np.mean(np.isfinite(fit.personalized_errors[: model.n_vertices])
                                  [face]))
         fit.metrics["coverage"] = coverage

@@ -33,7 +33,7 @@ from facefit._options import KeywordOptions
 from facefit._parallel import fork_map
 from facefit._runtime import with_fitting_runtime
 from facefit.errors import InvalidInputError
-from facefit.fitting.checks import check_face_overlap, check_face_shape, fit_warnings
+from facefit.fitting.checks import check_face_overlap, check_face_shape
 from facefit.fitting.correctives import with_expression_correctives
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
 from facefit.fitting.frame_fit import FrameSettings
@@ -44,7 +44,6 @@ from facefit.fitting.initialization import (
 )
 from facefit.fitting.inputs import (
     full_landmarks,
-    in_scan_units,
     landmark_pairs,
     neutral_index,
     read_scan_input,
@@ -52,11 +51,11 @@ from facefit.fitting.inputs import (
 from facefit.fitting.metrics import (
     distance_summary,
     fit_to_scan_distances,
-    landmark_residuals,
     scan_to_fit_distances,
 )
 from facefit.fitting.passes import PassFitter, ProgressCallback, ScanState
 from facefit.fitting.priors import DEFAULT_FROZEN_EXPRESSIONS
+from facefit.fitting.scan_fits import ScanFit, score_fit
 from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
@@ -172,57 +171,6 @@ class PersonalizeOptions(KeywordOptions):
     pass2_identity: bool = False
     robust_scale: tuple[float, float] = (3.0, 0.5)
     expression_correctives: bool = True
-
-
-@dataclasses.dataclass
-class ScanFit:
-    """The fits of one scan.
-
-    Attributes
-    ----------
-    name : str
-        Scan name (file stem).
-    scan : Scan
-        The scan (vertices in mm, in its own frame).
-    pose : Similarity
-        Maps the model frame into the scan frame (mm).
-    expression : (n_ex,)
-        ``ψ_k`` of pass 2.
-    generic_vertices : (N, 3)
-        Pass-1 fit ``M(θ₁, ψ_k¹)``, model frame, on the input model's mesh.
-    personalized_vertices : (N', 3)
-        Pass-2 fit ``M(θ, ψ_k) + U*``, model frame, on the (possibly subdivided) mesh.
-    generic_errors, personalized_errors : (N,), (N',)
-        Per fit vertex, the distance to the scan (mm); NaN where masked or off the scan.
-    metrics : dict
-        ``{"generic": {...}, "personalized": {...}}``, each with ``"fit_to_scan"`` (over the
-        model vertices both fits put on the scan, so the passes compare like for like) and
-        ``"scan_to_fit"`` distance statistics (mm); ``"coverage"``: fraction of the model's
-        unmasked face on the scan; ``"landmarks"`` (when given): residuals (mm) between the
-        given landmarks and the fitted model's own.
-    landmarks : (68, 3), optional
-        The given landmarks in the scan frame (mm), iBUG order, NaN where undefined.
-    warnings : list of str
-        Why this fit looks implausible, if it does.
-    """
-
-    name: str
-    scan: Scan
-    pose: Similarity
-    expression: np.ndarray
-    generic_pose: Similarity
-    generic_expression: np.ndarray
-    generic_vertices: np.ndarray
-    personalized_vertices: np.ndarray
-    generic_errors: np.ndarray | None = None
-    personalized_errors: np.ndarray | None = None
-    metrics: dict = dataclasses.field(default_factory=dict)
-    landmarks: np.ndarray | None = None
-    warnings: list[str] = dataclasses.field(default_factory=list)
-
-    def to_scan_units(self, vertices: np.ndarray, pose: Similarity | None = None) -> np.ndarray:
-        """Model-frame vertices ``(N, 3)`` in this scan's own frame and file units."""
-        return in_scan_units(self.scan, pose or self.pose, vertices)
 
 
 @dataclasses.dataclass
@@ -464,36 +412,12 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     measured = fork_map(distances, range(len(states)), jobs=jobs, done=measured_one)
     for k, (state, (g_pose, g_expr, g_vertices)) in enumerate(zip(states, generic,
                                                                     strict=True)):
-        p_vertices = instances[k]
         given = inputs[k].landmarks
         fit = ScanFit(state.name, state.scan, state.pose, state.expression.copy(), g_pose,
-                      g_expr, g_vertices, p_vertices,
+                      g_expr, g_vertices, instances[k],
                       landmarks=None if given is None else full_landmarks(given))
-        fit.generic_errors, fit.personalized_errors, g_scan_to_fit, p_scan_to_fit = \
-            measured[k]
-        # like for like: the model's own vertices that both fits put on the scan
-        common = (np.isfinite(fit.generic_errors)
-                  & np.isfinite(fit.personalized_errors[: model.n_vertices]))
-        fit.metrics["generic"] = {
-            "fit_to_scan": distance_summary(fit.generic_errors[: model.n_vertices][common]),
-            "scan_to_fit": g_scan_to_fit}
-        fit.metrics["personalized"] = {
-            "fit_to_scan": distance_summary(
-                fit.personalized_errors[: model.n_vertices][common]),
-            "scan_to_fit": p_scan_to_fit}
-        coverage = float(np.mean(np.isfinite(fit.personalized_errors[: model.n_vertices])
-                                 [face]))
-        fit.metrics["coverage"] = coverage
-        landmark_median = None
-        if fit.landmarks is not None:
-            ids = model.landmarks["ibug68"]
-            fitted = fit.pose.apply(p_vertices[np.maximum(ids, 0)])
-            fitted[ids < 0] = np.nan
-            fit.metrics["landmarks"] = landmark_residuals(fit.landmarks, fitted)
-            landmark_median = fit.metrics["landmarks"]["median"]
-        fit.warnings = fit_warnings(str(state.scan.path or state.name),
-                                    fit.metrics["personalized"]["fit_to_scan"]["median"],
-                                    coverage, landmark_median)
+        score_fit(fit, *measured[k], n_model=model.n_vertices, face=face,
+                  landmark_ids=model.landmarks.get("ibug68"))
         for message in fit.warnings:
             log.warning("%s", message)
         warnings.extend(fit.warnings)

@@ -17,6 +17,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -98,8 +99,11 @@ def _nothing(_) -> None:
 
 
 def _can_fork() -> bool:
-    return ("fork" in multiprocessing.get_all_start_methods()
-            and not multiprocessing.current_process().daemon)  # daemons may not have children
+    # Linux only: on macOS, fork is unsafe with the system's frameworks (Python's default
+    # there is spawn), and Windows has none; daemonic processes may not have children
+    return (sys.platform.startswith("linux")
+            and "fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon)
 
 
 class ForkedPool:
@@ -108,8 +112,9 @@ class ForkedPool:
     at that moment (so open the pool once the shared state is ready); payloads and results
     travel pickled, so keep them to small arrays.
 
-    With ``jobs`` 1, where the OS cannot fork, or in a daemonic process (which may not start
-    others), :meth:`map` runs ``func`` in this process. Use as a context manager.
+    With ``jobs`` 1, off Linux (macOS's frameworks do not survive a fork; Windows cannot
+    fork), or in a daemonic process (which may not start others), :meth:`map` runs
+    ``func`` in this process. Use as a context manager.
 
     Parameters
     ----------
@@ -191,10 +196,11 @@ def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = N
              done: Callable[[int], None] | None = None) -> list[R]:
     """``[func(item) for item in items]``, spread over forked worker processes.
 
-    Runs in this process when one job suffices (``jobs`` 1, one item, one core), where
-    the OS cannot fork, or in a daemonic process. A worker's exception is raised here, as
-    if ``func`` had raised it (the first one in item order); a worker that dies (killed,
-    out of memory) makes the remaining items run here instead, with a warning.
+    Runs in this process when one job suffices (``jobs`` 1, one item, one core), off
+    Linux, or in a daemonic process (see :class:`ForkedPool`). A worker's exception is
+    raised here, as if ``func`` had raised it (the first one in item order); a worker that
+    dies (killed, out of memory) makes the remaining items run here instead, with a
+    warning.
 
     Parameters
     ----------

@@ -9,7 +9,9 @@ iterations), listed ``--repeat`` times (``person011_0``, ``person011_0-r2``, ...
 personalised three ways, each into its own fresh folder:
 
 1. a sequential loop in this process, as a user would write it:
-   ``facefit.personalize`` then ``write_personalization`` per person;
+   ``facefit.personalize`` then ``write_personalization`` per person, in one process
+   (``jobs=1``, as a batch worker runs a person; by default ``personalize`` would also
+   spread a person's per-scan work over the cores);
 2. ``facefit.personalize_many`` on a 1-worker ``LocalCluster``;
 3. ``facefit.personalize_many`` on a 2-worker ``LocalCluster``.
 
@@ -69,7 +71,9 @@ def sequential(people: list[Person], out: Path, options: dict):
     times = []
     for person in people:
         t0 = time.perf_counter()
-        result = personalize(model, list(person.scans), list(person.landmarks), **options)
+        # one process (jobs=1), as each batch worker runs: the ratio is the batch's scaling
+        result = personalize(model, list(person.scans), list(person.landmarks), jobs=1,
+                             **options)
         attach_landmarks(result, list(person.landmarks))
         write_personalization(result, out / person.name)
         times.append(time.perf_counter() - t0)

@@ -1,7 +1,7 @@
 """Personalisation on the bench people: accuracy at the ground truth, wall time, nricp baseline.
 
 Run: ``python benchmarks/bench_personalize.py [--persons person011_0 ...] [--quick]
-[--no-nricp] [--model default|PATH]``.
+[--no-nricp] [--model default|PATH] [--jobs N]``.
 
 For every person in ``<shared>/data/bench`` (``FACEFIT_SHARED`` or ``../shared``), with and
 without landmarks, the four training scans listed in ``person.json`` are personalised together.
@@ -19,7 +19,9 @@ and its solves; dense products: the joint step's Hessian and gradient, the bound
 the model instances; each timed exclusively, so nested work counts once) and the peak memory
 of the process during the run (``VmHWM`` from ``/proc/self/status``, reset before each run
 through ``/proc/self/clear_refs``; ``ru_maxrss``, the peak since start, where that is
-unavailable).
+unavailable), and that of the largest worker process. ``personalize`` spreads per-scan work
+over worker processes (``--jobs``, default one per core); the split counts only the work
+done in this process, so it is complete with ``--jobs 1``.
 
 Baseline, same run: ``trimesh.registration.nricp_amberg`` with its default step schedule fits
 the model's mean mesh (started at facefit's landmark alignment, with the 68 landmarks as its
@@ -156,6 +158,14 @@ def peak_memory_mib(reset: bool) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def worker_peak_mib() -> float:
+    """Largest peak resident memory (MiB) of a finished worker process since the start
+    (pages shared with this process count in both)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+
+
 def run_person(model, person: Path, use_landmarks: bool, options: dict, timer: WorkTimer):
     names = json.loads((person / "person.json").read_text())["train"]
     scans = [person / f"{n}.ply" for n in names]
@@ -166,6 +176,7 @@ def run_person(model, person: Path, use_landmarks: bool, options: dict, timer: W
     result = personalize(model, scans, landmarks, **options)
     seconds = time.perf_counter() - t
     peak = peak_memory_mib(reset)
+    workers = worker_peak_mib()
     work = timer.summary()
     with tempfile.TemporaryDirectory() as folder:
         t = time.perf_counter()
@@ -175,7 +186,9 @@ def run_person(model, person: Path, use_landmarks: bool, options: dict, timer: W
     split = ", ".join(f"{k} {v:.1f}" for k, v in result.timings.items())
     print(f"{person.name} ({'with' if use_landmarks else 'without'} landmarks): {seconds:.1f} s "
           f"[{split}; then writing {write_s:.1f} s, personalized.npz {size:.1f} MB]; peak "
-          f"memory {peak:.0f} MiB{'' if reset else ' (since start)'}; of the {seconds:.1f} s: "
+          f"memory {peak:.0f} MiB{'' if reset else ' (since start)'}"
+          f"{f' (a worker process: {workers:.0f} MiB)' if workers else ''}; of the "
+          f"{seconds:.1f} s: "
           f"{work}", flush=True)
     rows = []
     for name, fit in zip(names, result.fits, strict=True):
@@ -216,6 +229,9 @@ def main() -> None:
                         help="'default' or a model file load_model accepts")
     parser.add_argument("--quick", action="store_true", help="fewer outer iterations")
     parser.add_argument("--no-nricp", action="store_true", help="skip the nricp baseline")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="personalize's worker processes (default one per core; the "
+                             "split counts only this process's work unless 1)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -223,7 +239,7 @@ def main() -> None:
                else sorted(p for p in BENCH.iterdir() if (p / "person.json").is_file()))
     model = load_model(args.model)
     timer = instrument()
-    options = QUICK if args.quick else {}
+    options = dict(QUICK if args.quick else {}, jobs=args.jobs)
     print(f"model {model.name}: {model.n_vertices} vertices, {model.n_identity} identity, "
           f"{model.n_expression} expression; options {options or 'defaults'}")
     header = (f"{'person':13s} {'lmk':3s} {'scan':8s} | {'generic':>7} {'personal':>8} "

@@ -100,7 +100,8 @@ def personalize_command(
     neutral: NeutralScan = "auto",
     strict: Strict = False,
     jobs: Annotated[int | None, typer.Option(
-        help="Processes aligning scans without landmarks (default: one per core).",
+        help="Processes for the per-scan work: alignment without landmarks, "
+             "correspondences, metrics (default: one per core).",
         show_default=False)] = None,
     overwrite: Overwrite = False,
     verbose: Verbose = False,

@@ -105,3 +105,17 @@ def test_a_pool_keeps_its_workers_and_what_they_inherited():
 def test_a_pool_of_one_job_runs_here():
     with ForkedPool(lambda x: os.getpid(), 1) as pool:
         assert pool.map([0, 1]) == [PARENT, PARENT]
+
+
+def test_workers_that_cannot_start_leave_the_work_here(monkeypatch, caplog):
+    import facefit._parallel as parallel
+
+    class NoForks(parallel.ProcessPoolExecutor):
+        def submit(self, *args, **kwargs):
+            raise OSError("Resource temporarily unavailable")
+
+    monkeypatch.setattr(parallel, "ProcessPoolExecutor", NoForks)
+    with caplog.at_level(logging.WARNING, logger="facefit._parallel"):
+        assert fork_map(lambda i: (os.getpid(), i), range(3), jobs=2) == [
+            (PARENT, 0), (PARENT, 1), (PARENT, 2)]
+    assert "could not start worker processes" in caplog.text

@@ -140,6 +140,9 @@ class ForkedPool:
                 initializer=_start_worker)
             try:  # a fork start method starts every worker at the first task: now
                 self._executor.submit(_nothing, None).result()
+            except (OSError, BrokenProcessPool) as exc:  # e.g. a process limit
+                self.close()
+                log.warning("could not start worker processes (%s); working in one", exc)
             finally:
                 del _FUNCS[self._token]
 

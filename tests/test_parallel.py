@@ -119,3 +119,20 @@ def test_workers_that_cannot_start_leave_the_work_here(monkeypatch, caplog):
         assert fork_map(lambda i: (os.getpid(), i), range(3), jobs=2) == [
             (PARENT, 0), (PARENT, 1), (PARENT, 2)]
     assert "could not start worker processes" in caplog.text
+
+
+def test_the_environment_sets_the_default_jobs(monkeypatch):
+    monkeypatch.setenv("FACEFIT_JOBS", "1")
+    assert resolve_jobs(None, 8) == 1
+    assert fork_map(lambda i: os.getpid(), [0, 1]) == [PARENT, PARENT]
+    monkeypatch.setenv("FACEFIT_JOBS", "3")
+    assert resolve_jobs(None, 8) == 3
+    assert resolve_jobs(2, 8) == 2  # an explicit number wins
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
+def test_a_bad_environment_value_is_refused_naming_the_variable(monkeypatch, value):
+    monkeypatch.setenv("FACEFIT_JOBS", value)
+    with pytest.raises(InvalidInputError, match=f"FACEFIT_JOBS must be a positive integer, "
+                                                f"got '{value}'"):
+        resolve_jobs(None, 4)

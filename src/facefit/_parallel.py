@@ -25,7 +25,7 @@ from typing import TypeVar
 
 from facefit.errors import InvalidInputError
 
-__all__ = ["ForkedPool", "available_cores", "fork_map", "resolve_jobs"]
+__all__ = ["ForkedPool", "available_cores", "default_jobs", "fork_map", "resolve_jobs"]
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +45,30 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+#: Environment variable with the default number of worker processes (e.g. 1 to keep all
+#: work in one process under a scheduler that counts processes).
+JOBS_VARIABLE = "FACEFIT_JOBS"
+
+
+def default_jobs() -> int:
+    """Worker processes when none are asked for: ``$FACEFIT_JOBS``, else one per core.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``FACEFIT_JOBS`` is set to anything but a positive integer.
+    """
+    value = os.environ.get(JOBS_VARIABLE, "").strip()
+    if not value:
+        return available_cores()
+    if not value.isdigit() or int(value) < 1:
+        raise InvalidInputError(f"{JOBS_VARIABLE} must be a positive integer, got {value!r}")
+    return int(value)
+
+
 def resolve_jobs(jobs: int | None, tasks: int) -> int:
-    """Worker processes for ``tasks`` independent tasks: ``jobs`` (``None``: one per
-    available core), never more than the tasks; 1 means in this process.
+    """Worker processes for ``tasks`` independent tasks: ``jobs`` (``None``:
+    :func:`default_jobs`), never more than the tasks; 1 means in this process.
 
     Raises
     ------
@@ -56,7 +77,7 @@ def resolve_jobs(jobs: int | None, tasks: int) -> int:
     """
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise InvalidInputError(f"jobs must be a positive integer or None, got {jobs!r}")
-    wanted = available_cores() if jobs is None else jobs
+    wanted = default_jobs() if jobs is None else jobs
     return max(1, min(wanted, tasks))
 
 
@@ -121,8 +142,8 @@ class ForkedPool:
     func : callable
         Called with one payload (in a worker); its result must be picklable.
     jobs : int, optional
-        Worker processes; default one per available core, never more than ``tasks``
-        (see :func:`resolve_jobs`).
+        Worker processes; default ``$FACEFIT_JOBS`` or one per available core, never
+        more than ``tasks`` (see :func:`resolve_jobs`).
     tasks : int, optional
         Payloads per :meth:`map` (more workers would idle).
     """

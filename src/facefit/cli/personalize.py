@@ -101,7 +101,7 @@ def personalize_command(
     strict: Strict = False,
     jobs: Annotated[int | None, typer.Option(
         help="Processes for the per-scan work: alignment without landmarks, "
-             "correspondences, metrics (default: one per core).",
+             "correspondences, metrics (default: $FACEFIT_JOBS, else one per core).",
         show_default=False)] = None,
     overwrite: Overwrite = False,
     verbose: Verbose = False,

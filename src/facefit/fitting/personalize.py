@@ -30,7 +30,7 @@ from os import PathLike
 import numpy as np
 
 from facefit._options import KeywordOptions
-from facefit._parallel import fork_map
+from facefit._parallel import fork_map, resolve_jobs
 from facefit._runtime import with_fitting_runtime
 from facefit.errors import InvalidInputError
 from facefit.fitting.checks import check_face_overlap, check_face_shape
@@ -274,9 +274,9 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         ``progress(stage, done, total)`` after every outer iteration.
     jobs : int, optional
         Processes for the work that is independent per scan (the automatic alignment of
-        scans without landmarks, every outer iteration's correspondences): default one
-        per available core; 1 keeps all work in this process (a batch that already runs
-        one person per core).
+        scans without landmarks, every outer iteration's correspondences): default
+        ``$FACEFIT_JOBS``, else one per available core; 1 keeps all work in this process
+        (a batch that already runs one person per core).
     **options
         Fields of :class:`PersonalizeOptions`.
 
@@ -287,6 +287,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     from facefit.models import load_model
 
     opts = PersonalizeOptions.from_kwargs(**options)
+    resolve_jobs(jobs, 1)  # a bad `jobs` or $FACEFIT_JOBS fails before any work
     if not isinstance(model, FaceModel):
         model = load_model(model)
     scans = list(scans)

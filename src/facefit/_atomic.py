@@ -289,6 +289,34 @@ def _terminate_as_exception() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back while the block runs and deliver them after it (to the
+    handlers in place before), so that creating or removing a temporary folder is never
+    cut in half: a Ctrl-C that landed there left ``.<name>.facefit-tmp-*`` behind. Only
+    the main thread can do this; elsewhere the block just runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {}
+    try:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, lambda n, frame: pending.append(n))
+    except (ValueError, OSError):  # not the main interpreter
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        yield
+        return
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for signum in dict.fromkeys(pending):
+            signal.raise_signal(signum)
+
+
 # ------------------------------------------------------------------ writing
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
@@ -306,9 +334,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with _terminate_as_exception():
-        tmp_dir = Path(tempfile.mkdtemp(prefix=f".{path.name}.{TEMP_TAG}", dir=path.parent))
+        tmp_dir = None
         try:
-            (tmp_dir / OWNER_FILE).write_text(json.dumps(_owner()), encoding="utf-8")
+            with _signals_deferred():  # the folder exists exactly when tmp_dir names it
+                tmp_dir = Path(tempfile.mkdtemp(prefix=f".{path.name}.{TEMP_TAG}",
+                                                dir=path.parent))
+                (tmp_dir / OWNER_FILE).write_text(json.dumps(_owner()), encoding="utf-8")
             tmp = tmp_dir / path.name
             yield tmp
             if tmp.is_dir():
@@ -321,7 +352,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             else:
                 raise FileNotFoundError(f"nothing was written to {tmp}")
         finally:
-            shutil.rmtree(tmp_dir, ignore_errors=True)
+            if tmp_dir is not None:
+                with _signals_deferred():
+                    shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
 def _commit_folder(tmp: Path, path: Path) -> None:

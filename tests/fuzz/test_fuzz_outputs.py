@@ -261,6 +261,40 @@ def test_sigterm_inside_atomic_folder_write(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("moment", ["creating", "removing"])
+def test_ctrl_c_while_the_temporary_folder_is_made_or_removed_leaves_nothing(tmp_path,
+                                                                            moment):
+    # a Ctrl-C that landed inside the temporary folder's own bookkeeping (found by the
+    # batch's Ctrl-C test under load: `.batch.json.facefit-tmp-*` left behind)
+    code = textwrap.dedent("""
+        import os, shutil, signal, sys, tempfile
+        from pathlib import Path
+        from facefit._atomic import atomic_path
+        moment = sys.argv[2]
+        real_mkdtemp, real_rmtree = tempfile.mkdtemp, shutil.rmtree
+        def mkdtemp(*args, **kwargs):
+            made = real_mkdtemp(*args, **kwargs)
+            if moment == "creating":
+                os.kill(os.getpid(), signal.SIGINT)  # after the folder exists
+            return made
+        def rmtree(path, *args, **kwargs):
+            if moment == "removing":
+                os.kill(os.getpid(), signal.SIGINT)  # before it is gone
+            return real_rmtree(path, *args, **kwargs)
+        tempfile.mkdtemp, shutil.rmtree = mkdtemp, rmtree
+        try:
+            with atomic_path(Path(sys.argv[1]) / "batch.json") as tmp:
+                tmp.write_text("{}")
+        except KeyboardInterrupt:
+            sys.exit(130)
+    """)
+    proc = run_subprocess([tmp_path, moment], code=code)
+    assert proc.returncode == 130, proc.stderr
+    # interrupted while removing, the write itself had finished and stays
+    assert [p.name for p in tmp_path.iterdir()] == ([] if moment == "creating"
+                                                     else ["batch.json"])
+
+
 # ------------------------------------------------------------------ names from files
 def test_names_read_from_files_never_become_paths(tmp_path):
     """Model name, expression names and frame labels with '../' and '/' stay text."""

@@ -7,7 +7,9 @@ scan's correspondences (model-to-scan point-to-plane rows, the scan-to-model pul
 into the same rows, landmark point pairs) and takes the joint Gauss–Newton step of
 :mod:`facefit.fitting.joint` in the coefficients and every pose; with offsets, ``U*``
 (:func:`facefit.fitting.joint.normal_offset_step`) first. ``options`` are the
-:class:`facefit.fitting.personalize.PersonalizeOptions` of the run.
+:class:`facefit.fitting.personalize.PersonalizeOptions` of the run. The scans'
+correspondences, independent of each other, are found in worker processes forked once per
+pass (:class:`facefit._parallel.ForkedPool`).
 """
 
 from __future__ import annotations
@@ -185,7 +187,8 @@ class PassFitter:
         self.pairs = exclusive_pairs(self.source.expression_names)
         self.directions: np.ndarray | None = None
         self.fixed_identity = False
-        #: Worker processes for the scans' correspondences (None: one per core).
+        #: Worker processes for the scans' correspondences (None: ``$FACEFIT_JOBS``, else
+        #: one per core; see :class:`facefit._parallel.ForkedPool`).
         self.jobs: int | None = None
         self.history: list[dict] = []
         self._constant_jacobians: Jacobians | None = None
@@ -315,6 +318,7 @@ class PassFitter:
 
     def _run(self, pool: ForkedPool, identity: np.ndarray, offsets: np.ndarray | None, *,
              iterations: int, landmark_schedule: Callable[[int], float], label: str):
+        """The outer iterations of :meth:`run`, the scans' correspondences from ``pool``."""
         o = self.options
         for it in range(iterations):
             max_distance = annealed(*o.max_distance, it, iterations)

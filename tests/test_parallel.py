@@ -30,8 +30,7 @@ def test_results_come_back_in_order_from_other_processes():
     items = list(range(7))
     results = fork_map(lambda i: (os.getpid(), state.scale * np.full(2, i)), items, jobs=2)
     assert [r[1].tolist() for r in results] == [[3.0 * i] * 2 for i in items]
-    assert {r[0] for r in results} - {PARENT}  # the work ran in worker processes
-    assert PARENT not in {r[0] for r in results}
+    assert PARENT not in {r[0] for r in results}  # the work ran in worker processes
 
 
 def test_one_job_or_one_item_runs_here():

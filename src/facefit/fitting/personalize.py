@@ -274,7 +274,8 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         ``progress(stage, done, total)`` after every outer iteration.
     jobs : int, optional
         Processes for the work that is independent per scan (the automatic alignment of
-        scans without landmarks, every outer iteration's correspondences): default
+        scans without landmarks, every outer iteration's correspondences, the correctives'
+        residual fields, the final metrics): default
         ``$FACEFIT_JOBS``, else one per available core; 1 keeps all work in this process
         (a batch that already runs one person per core).
     **options
@@ -304,15 +305,14 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     timings["load"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    if progress:
-        progress("align", 0, len(inputs))
     unmarked = [item for item in inputs if item.landmarks is None]
     settings = _frame_settings(opts)
 
-    def aligned(n: int) -> None:
+    def aligned(n: int) -> None:  # scans with landmarks are aligned at once
         if progress:
             progress("align", len(inputs) - len(unmarked) + n, len(inputs))
 
+    aligned(0)
     # each scan's search is independent and mostly libigl queries, which hold the GIL
     searched = iter(fork_map(lambda item: judged_automatic_pose(model, item, settings),
                              unmarked, jobs=jobs, done=aligned))
@@ -394,16 +394,11 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         """Scan k's per-vertex fit → scan distances of both fits and their scan → fit
         summaries (a scan's are independent of the others': computed on every core)."""
         state, (g_pose, _, g_vertices) = states[k], generic[k]
-        g_errors = fit_to_scan_distances(state.index, g_pose.apply(g_vertices),
-                                         fitter.candidates)
-        p_errors = fit_to_scan_distances(state.index, state.pose.apply(instances[k]),
-                                         fitter2.candidates)
-        return (g_errors, p_errors,
-                distance_summary(scan_to_fit_distances(state.scan, g_pose.apply(g_vertices),
-                                                       model.faces)),
-                distance_summary(scan_to_fit_distances(state.scan,
-                                                       state.pose.apply(instances[k]),
-                                                       fine.faces)))
+        g_fit, p_fit = g_pose.apply(g_vertices), state.pose.apply(instances[k])  # scan frame
+        return (fit_to_scan_distances(state.index, g_fit, fitter.candidates),
+                fit_to_scan_distances(state.index, p_fit, fitter2.candidates),
+                distance_summary(scan_to_fit_distances(state.scan, g_fit, model.faces)),
+                distance_summary(scan_to_fit_distances(state.scan, p_fit, fine.faces)))
 
     def measured_one(n: int) -> None:
         if progress:

@@ -233,7 +233,7 @@ def save_native(model: FaceModel, path: str | PathLike, *, dtype=np.float64,
 
     ``dtype=np.float32`` halves the size at ~1e-4 mm precision (used for the embedded model).
     ``compact``: the bases of a subdivided model (a personalised one) are stored once, on
-    the coarse mesh (see the module docstring: the default model personalised is 6.8 MB
+    the coarse mesh (see the module docstring: the default model personalised is 7.0 MiB
     instead of 29 MB in float32). ``compresslevel``: zlib level 1–9, 0 to store the
     arrays uncompressed.
     """

@@ -110,7 +110,7 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
         # report (zlib releases the GIL: 0.9 s of the 4.3 s of writing, hidden on 2 cores).
         # float32 keeps the files at half the size; 1e-5 mm is far below any fit error.
         # The personalised model's bases are the source's subdivided: stored once, on
-        # the coarse mesh (native format version 2; 7.0 MB instead of 28 MB)
+        # the coarse mesh (native format version 2; 7.0 MiB instead of 28 MB)
         with ThreadPoolExecutor(max_workers=1) as pool:
             models = pool.submit(_save_models, result, tmp)
             for fit, stem in zip(result.fits, stems, strict=True):

@@ -9,6 +9,7 @@ from facefit.fitting.correspondences import (
     CoverageSamples,
     find_correspondences,
     find_coverage_targets,
+    fold_point_pairs,
 )
 from facefit.geometry.closest import ClosestPoints, paper_distance
 from facefit.geometry.transforms import Similarity
@@ -233,3 +234,39 @@ def test_coverage_asks_no_sample_beyond_the_box_and_keeps_every_pull():
     assert cover.n_accepted == int(ok.sum())
     expected = np.bincount(f[face[ok]].ravel(), (0.7 * bary[ok]).ravel(), minlength=len(v))
     np.testing.assert_allclose(cover.weights, expected, rtol=1e-12)
+
+
+def test_folded_pairs_have_the_gradient_and_bound_of_the_pairs():
+    """Pairs on triangles folded onto their corners: the per-vertex quadratic has the same
+    gradient as Σ w‖p − q‖² (a naive loop over the pairs) and lies above it."""
+    rng = np.random.default_rng(3)
+    vertices = rng.normal(size=(30, 3)) * 10.0
+    triangles = np.stack([rng.choice(30, 3, replace=False) for _ in range(50)])
+    bary = rng.dirichlet(np.ones(3), size=50)
+    weights = rng.uniform(0.1, 2.0, 50)
+    targets = np.einsum("lc,lcd->ld", bary, vertices[triangles]) + rng.normal(size=(50, 3))
+
+    def pair_energy(v):
+        p = np.einsum("lc,lcd->ld", bary, v[triangles])
+        return float(np.sum(weights * np.sum((p - targets) ** 2, axis=1)))
+
+    residuals = targets - np.einsum("lc,lcd->ld", bary, vertices[triangles])
+    folded_w, folded_t = fold_point_pairs(vertices, triangles, bary, weights, residuals)
+    naive = np.zeros_like(vertices)
+    for pair in range(50):
+        for corner in range(3):
+            naive[triangles[pair, corner]] -= 2 * weights[pair] * bary[pair, corner] * \
+                residuals[pair]
+    np.testing.assert_allclose(2 * folded_w[:, None] * (vertices - folded_t), naive,
+                               atol=1e-9)
+    unused = np.setdiff1d(np.arange(30), triangles)
+    assert np.all(folded_w[unused] == 0)
+
+    def folded_energy(v):
+        return float(np.sum(folded_w * np.sum((v - folded_t) ** 2, axis=1)))
+
+    # a majoriser: equal gradients here, never below the pairs' energy after a move
+    for _ in range(5):
+        moved = vertices + rng.normal(size=vertices.shape)
+        assert folded_energy(moved) - folded_energy(vertices) >= \
+            pair_energy(moved) - pair_energy(vertices) - 1e-9

@@ -318,22 +318,58 @@ def find_coverage_targets(index: ClosestPoints, pose: Similarity, samples: Cover
         sample_normals = sample_normals * np.where(cosine < 0, -1.0, 1.0)[:, None]
         cosine = np.abs(cosine)
     ok = ~on_border & (distance <= max_distance) & (cosine >= np.cos(np.radians(max_angle_deg)))
-    n = len(points)
     tri = faces[face[ok]]                                   # (S', 3) pulled vertices
+    weights, targets = fold_point_pairs(points, tri, bary[ok], np.full(len(tri), weight),
+                                        queries[ok] - closest[ok])
     w = (weight * bary[ok]).ravel()                         # (3 S',)
-    pulled = (points[tri] + (queries[ok] - closest[ok])[:, None, :]).reshape(-1, 3)
-    # float64 even when no pair is accepted (bincount of nothing is integer)
-    weights = np.bincount(tri.ravel(), w, minlength=n).astype(np.float64)
-    targets = np.stack([np.bincount(tri.ravel(), w * pulled[:, c], minlength=n)
-                        for c in range(3)], axis=1).astype(np.float64)
     pulling = np.repeat(sample_normals[ok], 3, axis=0)
-    normals = np.stack([np.bincount(tri.ravel(), w * pulling[:, c], minlength=n)
+    normals = np.stack([np.bincount(tri.ravel(), w * pulling[:, c], minlength=len(points))
                         for c in range(3)], axis=1).astype(np.float64)
-    has = weights > 0
-    targets[has] /= weights[has, None]
     length = np.linalg.norm(normals, axis=1)
     normals[length > 0] /= length[length > 0, None]
     return CoverageTargets(weights, targets, normals, int(np.count_nonzero(ok)))
+
+
+def fold_point_pairs(vertices: np.ndarray, triangles: np.ndarray, barycentric: np.ndarray,
+                     weights: np.ndarray, residuals: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs between points on the model's triangles and targets, as per-vertex targets.
+
+    A pair (model point ``p = Σ_j b_j m_j``, target ``q = p + r``, weight ``w``) becomes
+    ``w b_j ‖m_j − (m_j + r)‖²`` on each corner ``j``: the same gradient as ``w‖p − q‖²``
+    and, by convexity (``Σ b_j = 1``), an upper bound of it, so the per-vertex quadratic is
+    a majoriser and the data term keeps one point target per vertex.
+
+    Parameters
+    ----------
+    vertices : (N, 3)
+        The model instance (mm).
+    triangles : (P, 3) int
+        Corner vertices of each pair's model point.
+    barycentric : (P, 3)
+        The point's weights on those corners (rows sum to 1).
+    weights : (P,)
+        Pair weights.
+    residuals : (P, 3)
+        ``q − p`` per pair (mm), in the frame of ``vertices``.
+
+    Returns
+    -------
+    weights : (N,)
+        Summed ``w b_j`` per vertex (0 where no pair pulls).
+    targets : (N, 3)
+        Weighted mean target per vertex (mm); 0 where ``weights`` is 0.
+    """
+    n = len(vertices)
+    w = (np.asarray(weights, np.float64)[:, None] * barycentric).ravel()       # (3 P,)
+    pulled = (vertices[triangles] + residuals[:, None, :]).reshape(-1, 3)
+    # float64 even when there is no pair (bincount of nothing is integer)
+    total = np.bincount(triangles.ravel(), w, minlength=n).astype(np.float64)
+    targets = np.stack([np.bincount(triangles.ravel(), w * pulled[:, c], minlength=n)
+                        for c in range(3)], axis=1).astype(np.float64)
+    has = total > 0
+    targets[has] /= total[has, None]
+    return total, targets
 
 
 def annealed(start: float, stop: float, step: int, steps: int) -> float:

@@ -32,6 +32,7 @@ from facefit.fitting.correspondences import (
     coverage_faces,
     find_correspondences,
     find_coverage_targets,
+    fold_point_pairs,
     mean_vertex_area,
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
@@ -59,6 +60,7 @@ from facefit.models.base import FaceModel
 
 if TYPE_CHECKING:
     from facefit.fitting.personalize import PersonalizeOptions
+    from facefit.video.scan_landmarks import ScanLandmarks
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +87,7 @@ class ScanState:
     scale_bounds: tuple[float, float] = (0.0, np.inf)
     neutral: bool = False               # a designated neutral: ψ = 0
     last: Correspondences | None = None
+    auto_landmarks: ScanLandmarks | None = None  # detected, for a scan without landmarks
 
 
 def _merge_targets(weights: np.ndarray, targets: np.ndarray, extra_weights: np.ndarray,
@@ -135,6 +138,26 @@ def _landmark_targets(state: ScanState, n: int, weight: float):
         weights[state.landmark_ids] = weight * state.landmark_weights
         targets[state.landmark_ids] = state.pose.inverse().apply(state.landmarks)
     return weights, targets
+
+
+#: Scale (mm) of the Cauchy weights on automatic landmark pairs: MediaPipe's points are
+#: typically 3-5 mm from where the model puts the same feature, and now and then 15.
+AUTO_LANDMARK_SCALE_MM = 5.0
+
+
+def _auto_landmark_targets(state: ScanState, instance: np.ndarray, weight: float):
+    """Automatic landmark pairs as per-vertex ``(weights (n,), model-frame targets (n, 3))``:
+    each pair pulls its model point (on a triangle, folded onto the corners by
+    :func:`fold_point_pairs`) towards the detected scan point, robustly."""
+    marks = state.auto_landmarks
+    if weight <= 0 or marks is None:
+        return np.zeros(len(instance)), np.zeros((len(instance), 3))
+    model_points = np.einsum("lc,lcd->ld", marks.barycentric, instance[marks.triangles])
+    residuals = state.pose.inverse().apply(marks.points) - model_points
+    robust = 1.0 / (1.0 + np.einsum("ij,ij->i", residuals, residuals)
+                    / AUTO_LANDMARK_SCALE_MM ** 2)
+    return fold_point_pairs(instance, marks.triangles, marks.barycentric,
+                            weight * marks.weights * robust, residuals)
 
 
 def coefficient_bounds(model: FaceModel, options: PersonalizeOptions, *, resolution: float = 1.0
@@ -240,7 +263,8 @@ class PassFitter:
 
     def scan_data(self, state: ScanState, samples: CoverageSamples, identity: np.ndarray,
                   offsets: np.ndarray | None, *, max_distance: float,
-                  landmark_weight: float, robust_scale: float | None = None) -> ScanData:
+                  landmark_weight: float, auto_landmark_weight: float = 0.0,
+                  robust_scale: float | None = None) -> ScanData:
         """Correspondences of one scan at the current point, as the joint step's data."""
         o = self.options
         m = self.instance(identity, state.expression, offsets)
@@ -282,6 +306,9 @@ class PassFitter:
         point_weights = np.where(plane, 0.0, corr.weights)
         point_weights, point_targets = _merge_targets(
             point_weights, corr.targets, *_landmark_targets(state, len(m), landmark_weight))
+        point_weights, point_targets = _merge_targets(
+            point_weights, point_targets,
+            *_auto_landmark_targets(state, m, auto_landmark_weight))
         return ScanData(
             instance=m, jacobians=self.jacobians(identity, state.expression),
             point_weights=o.data_weight * point_weights, point_targets=point_targets,
@@ -289,7 +316,8 @@ class PassFitter:
             plane_points=plane_points, centre=self.pivot)
 
     def run(self, identity: np.ndarray, offsets: np.ndarray | None, *, iterations: int,
-            landmark_schedule: Callable[[int], float], label: str):
+            landmark_schedule: Callable[[int], float], label: str,
+            auto_landmark_schedule: Callable[[int], float] | None = None):
         """Outer iterations; with ``offsets`` (``(N,)`` along :attr:`directions`) also ``U*``.
 
         Returns ``(identity, offsets)``.
@@ -303,7 +331,8 @@ class PassFitter:
                           tasks=len(self.states))
         with pool:
             return self._run(pool, identity, offsets, iterations=iterations,
-                             landmark_schedule=landmark_schedule, label=label)
+                             landmark_schedule=landmark_schedule, label=label,
+                             auto_landmark_schedule=auto_landmark_schedule)
 
     def _scan_task(self, coverage: list[CoverageSamples], task: tuple
                    ) -> tuple[ScanData, Correspondences]:
@@ -317,12 +346,15 @@ class PassFitter:
         return data, state.last
 
     def _run(self, pool: ForkedPool, identity: np.ndarray, offsets: np.ndarray | None, *,
-             iterations: int, landmark_schedule: Callable[[int], float], label: str):
+             iterations: int, landmark_schedule: Callable[[int], float], label: str,
+             auto_landmark_schedule: Callable[[int], float] | None = None):
         """The outer iterations of :meth:`run`, the scans' correspondences from ``pool``."""
         o = self.options
         for it in range(iterations):
             max_distance = annealed(*o.max_distance, it, iterations)
             keywords = {"max_distance": max_distance, "landmark_weight": landmark_schedule(it),
+                        "auto_landmark_weight": auto_landmark_schedule(it)
+                        if auto_landmark_schedule else 0.0,
                         "robust_scale": None if offsets is not None else annealed(
                             *o.robust_scale, it, iterations)}
             found = pool.map([(k, identity, offsets, state.pose, state.expression, keywords)

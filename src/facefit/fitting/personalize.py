@@ -26,6 +26,7 @@ import logging
 import time
 from collections.abc import Sequence
 from os import PathLike
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,12 @@ from facefit.fitting.checks import check_face_overlap, check_face_shape
 from facefit.fitting.correctives import with_expression_correctives
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
 from facefit.fitting.frame_fit import FrameSettings
+from facefit.fitting.guidance import (
+    automatic_landmark_detector,
+    automatic_landmark_metrics,
+    automatic_landmark_warning,
+    guided_retry,
+)
 from facefit.fitting.initialization import (
     judged_automatic_pose,
     landmark_pose,
@@ -60,6 +67,9 @@ from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
+
+if TYPE_CHECKING:
+    from facefit.video.scan_landmarks import ScanLandmarks
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +156,18 @@ class PersonalizeOptions(KeywordOptions):
         misses on each expression scan is distributed onto the units that scan used
         (:mod:`facefit.fitting.correctives`; linear models). The training scans' weights
         stay as fitted.
+    auto_landmarks : bool
+        Detect landmarks on every mesh scan given without any (MediaPipe's face mesh on a
+        rendering of the aligned scan, :mod:`facefit.video.scan_landmarks`; needs the
+        ``[video]`` extra, and is skipped without it). They check pass 1: when a scan's
+        fitted lips lie far from them (a mouth closed over an open one), pass 1 runs again,
+        guided by them (:mod:`facefit.fitting.guidance`). Their distances from the final
+        fit are in each scan's metrics.
+    auto_landmark_weight : float
+        Weight of each automatic landmark pair (about 300 per scan, each robustly
+        down-weighted when far off) relative to one model vertex's data term at the start
+        of a guided pass 1; it decays to 0 by its end, so the geometry alone decides the
+        fit.
     """
 
     pass1_iterations: int = 10
@@ -171,6 +193,8 @@ class PersonalizeOptions(KeywordOptions):
     pass2_identity: bool = False
     robust_scale: tuple[float, float] = (3.0, 0.5)
     expression_correctives: bool = True
+    auto_landmarks: bool = True
+    auto_landmark_weight: float = 2.0
 
 
 @dataclasses.dataclass
@@ -313,9 +337,14 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
             progress("align", len(inputs) - len(unmarked) + n, len(inputs))
 
     aligned(0)
+    detect = automatic_landmark_detector(model, opts.auto_landmarks and bool(unmarked))
+
+    def align(item) -> tuple[Similarity, ScanLandmarks | None]:
+        pose = judged_automatic_pose(model, item, settings)
+        return pose, detect(item.scan, pose) if detect else None
+
     # each scan's search is independent and mostly libigl queries, which hold the GIL
-    searched = iter(fork_map(lambda item: judged_automatic_pose(model, item, settings),
-                             unmarked, jobs=jobs, done=aligned))
+    searched = iter(fork_map(align, unmarked, jobs=jobs, done=aligned))
     states = []
     for k, item in enumerate(inputs):
         state = ScanState(item.name, item.scan, item.index, None, None, None, None,
@@ -325,7 +354,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                 model, item.landmarks)
             state.pose = landmark_pose(model, item.landmarks, with_scale=opts.fit_scale)
         else:
-            state.pose = next(searched)
+            state.pose, state.auto_landmarks = next(searched)
         # the fit may correct the initial scale, not shrink the model onto a patch of the scan
         state.scale_bounds = (state.pose.scale / SCALE_FREEDOM, state.pose.scale * SCALE_FREEDOM)
         states.append(state)
@@ -341,8 +370,12 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     def landmark_schedule(it: int) -> float:
         return opts.landmark_weight * max(opts.landmark_floor, 1.0 - it / max(n1 - 1, 1))
 
+    starts = [s.pose for s in states]
     identity, _ = fitter.run(model.identity_vector(), None, iterations=n1,
                              landmark_schedule=landmark_schedule, label="pass 1")
+    identity = guided_retry(fitter, identity, starts, iterations=n1,
+                            landmark_schedule=landmark_schedule,
+                            weight=opts.auto_landmark_weight)
     if realign_stragglers(model, states, identity, fitter.candidates,
                           _frame_settings(opts), scale_freedom=SCALE_FREEDOM):
         identity, _ = fitter.run(identity, None, iterations=n1,
@@ -414,6 +447,12 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                       landmarks=None if given is None else full_landmarks(given))
         score_fit(fit, *measured[k], n_model=model.n_vertices, face=face,
                   landmark_ids=model.landmarks.get("ibug68"))
+        if state.auto_landmarks is not None:
+            fit.metrics["automatic_landmarks"] = automatic_landmark_metrics(
+                model, instances[k], state.pose, state.auto_landmarks)
+            warning = automatic_landmark_warning(str(state.scan.path or state.name),
+                                                 fit.metrics["automatic_landmarks"])
+            fit.warnings.extend([warning] if warning else [])
         for message in fit.warnings:
             log.warning("%s", message)
         warnings.extend(fit.warnings)

@@ -135,10 +135,12 @@ def refine_barycentric(face_ids: np.ndarray, bary: np.ndarray, n_coarse_faces: i
     return sub * n_coarse_faces + np.asarray(face_ids, np.int64), fine
 
 
-def read_default_mapping() -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-    """The shipped mapping: ``face_ids (468,)``, ``barycentric (468, 3)``,
-    ``residual_mm (468,)`` on the default model, and the SHA-256 of its triangles."""
-    path = files("facefit.models") / "data" / MAPPING_FILE
+def read_default_mapping(name: str = MAPPING_FILE
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """A shipped mapping (``name`` in ``facefit/models/data``): ``face_ids (468,)``,
+    ``barycentric (468, 3)``, ``residual_mm (468,)`` on the default model, and the SHA-256
+    of its triangles."""
+    path = files("facefit.models") / "data" / name
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
@@ -176,8 +178,13 @@ def _oval_mask(ids: np.ndarray) -> np.ndarray:
     return np.isin(ids, FACE_OVAL)
 
 
-def landmark_correspondence(model: FaceModel) -> LandmarkCorrespondence:
+def landmark_correspondence(model: FaceModel, *, mapping: str = MAPPING_FILE
+                            ) -> LandmarkCorrespondence:
     """The correspondence to use for ``model``.
+
+    ``mapping`` names the shipped mapping of the 468 points onto the default model:
+    :data:`MAPPING_FILE` for photographs (video), or
+    :data:`facefit.video.scan_landmarks.MAPPING_FILE` for renderings of scans.
 
     Raises
     ------
@@ -185,7 +192,7 @@ def landmark_correspondence(model: FaceModel) -> LandmarkCorrespondence:
         When the model is neither derived from the default model nor has ``ibug68``
         landmarks.
     """
-    face_ids, bary, residual, sha = read_default_mapping()
+    face_ids, bary, residual, sha = read_default_mapping(mapping)
     level = default_subdivision_level(model, sha)
     if level is not None:
         n_faces = len(model.faces) // 4 ** level

@@ -131,9 +131,9 @@ def main(argv=None) -> None:
         "# as a triangle of the model (face; its vertices v0 v1 v2) and barycentric weights",
         "# b0 b1 b2; residual_mm is the median distance of each person's point from it (99:",
         "# a point never seen, on the silhouette or an eye's rim, left where the video mapping",
-        "# puts it). Made",
-        f"# by tools/build_scan_landmark_mapping.py from {detected_people} people of the model",
-        f"# (seed {args.seed}) and MediaPipe 0.10.14's landmarks on their renderings.",
+        f"# puts it). Made by tools/build_scan_landmark_mapping.py from {detected_people} people",
+        f"# of the model (seed {args.seed}) and MediaPipe 0.10.14's landmarks on their",
+        "# renderings.",
         f"# default_faces_sha256={sha}",
         "landmark,face,v0,v1,v2,b0,b1,b2,residual_mm",
     ]

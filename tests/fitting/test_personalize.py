@@ -10,7 +10,9 @@ are rejected by design), in the scan frame, mm.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
+import os
 
 import numpy as np
 import pytest
@@ -323,6 +325,32 @@ def test_personalizes_a_real_bench_person(shared_data):
         # benchmarks/bench_personalize.py.
         assert personal["rms"] < 0.55, (name, personal)
         assert personal["rms"] < generic["rms"], (name, generic, personal)
+
+
+def test_an_open_mouth_fitted_shut_is_caught_and_fitted_again(shared_data):
+    """ICT's open-mouth scan without landmarks: pass 1 closes the model's mouth over it
+    (lips 13 mm from MediaPipe's points); the check sees it and the guided second try puts
+    the lips where they are."""
+    if importlib.util.find_spec("mediapipe") is None:
+        message = 'mediapipe not installed (pip install "facefit[video]")'
+        if os.environ.get("FACEFIT_REQUIRE_VIDEO"):
+            pytest.fail(message)
+        pytest.skip(message)
+    folder = shared_data / "bench" / "person011_0"
+    names = ["neutral", "brows", "smile", "open"]
+    result = personalize("default", [folder / f"{n}.ply" for n in names])
+    assert any(r["pass"] == "pass 1 (guided)" for r in result.history)
+    open_fit = result.fits[names.index("open")]
+    automatic = open_fit.metrics["automatic_landmarks"]
+    # measured: lips 12.0 mm from MediaPipe's points after the first pass 1, 4.3 after
+    # the second, 3.8 in the end (the other scans 2.4-4.0); RMS at the true surface
+    # 0.66 mm without the second try, 0.52-0.56 mm with it (issue 10: <= 0.6)
+    assert automatic["points"] > 200 and automatic["lips_median_mm"] < 6.0
+    gt = np.load(folder / "open.gt_narrow.npy") * open_fit.scan.to_mm
+    rms = distance_summary(points_to_surface(
+        gt, open_fit.pose.apply(open_fit.personalized_vertices), result.model.faces))["rms"]
+    assert rms < 0.6, rms
+    assert not open_fit.warnings
 
 
 def test_undefined_landmarks_are_skipped(model, person):

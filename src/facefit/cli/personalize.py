@@ -99,6 +99,10 @@ def personalize_command(
     subdivide: PersonalizeSubdivide = 1,
     neutral: NeutralScan = "auto",
     strict: Strict = False,
+    auto_landmarks: Annotated[bool, typer.Option(
+        "--auto-landmarks/--no-auto-landmarks",
+        help="Detect landmarks on scans given without any (MediaPipe, the [video] extra) to "
+             "check the fit and guide a second try where the lips are off.")] = True,
     jobs: Annotated[int | None, typer.Option(
         help="Processes for the per-scan work: alignment without landmarks, "
              "correspondences, metrics (default: $FACEFIT_JOBS, else one per core).",
@@ -115,4 +119,5 @@ def personalize_command(
         raise FacefitError(f"--jobs must be 1 or more, got {jobs}")
     run_personalization(model, scans, landmarks, units, output, overwrite=overwrite,
                         started=started, subdivide=subdivide, jobs=jobs,
-                        neutral=None if neutral.lower() == "none" else neutral, strict=strict)
+                        neutral=None if neutral.lower() == "none" else neutral, strict=strict,
+                        auto_landmarks=auto_landmarks)

@@ -67,6 +67,8 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
             "designated_neutral": k == result.neutral,
             "coverage": fit.metrics.get("coverage"),
             "landmarks": fit.metrics.get("landmarks"),
+            # MediaPipe's points on a scan given without landmarks, against the final fit
+            "automatic_landmarks": fit.metrics.get("automatic_landmarks"),
             "warnings": fit.warnings,
             "files": {"generic": f"fits/{stem}.generic.ply",
                       "personalized": f"fits/{stem}.personalized.ply"},
@@ -81,7 +83,8 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
                   "expressions": model.n_expression},
         "offsets_mm": {"rms": float(np.sqrt(np.mean(offsets**2))),
                        "max": float(offsets.max())},
-        # as run: pass 1 may have been repeated for re-aligned scans
+        # as run: pass 1 may have been repeated (guided by automatic landmarks, or for
+        # re-aligned scans)
         "iterations": {"pass1": sum(r["pass"].startswith("pass 1") for r in result.history),
                        "pass2": sum(r["pass"] == "pass 2" for r in result.history)},
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},

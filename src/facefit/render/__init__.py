@@ -6,8 +6,10 @@
   (:func:`render`, :func:`render_mesh`);
 - :mod:`facefit.render.images`: colour bars, side-by-side montages and PNG files.
 
-The renderer draws the pictures of the reports (:mod:`facefit.output`); nothing in the
-fitting core imports it.
+The renderer draws the pictures of the reports (:mod:`facefit.output`) and the grey views
+of scans that MediaPipe looks at (:mod:`facefit.video.scan_landmarks`); the fitting core
+reaches it only through the latter, when it checks a fit by automatic landmarks
+(:mod:`facefit.fitting.guidance`).
 """
 
 from __future__ import annotations

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import hashlib
 from pathlib import Path
 
 import igl
@@ -39,7 +38,7 @@ import numpy as np
 
 import facefit
 from facefit.geometry.transforms import Similarity, umeyama
-from facefit.video.correspondence import MEDIAPIPE_TO_IBUG68, N_MESH_POINTS
+from facefit.video.correspondence import MEDIAPIPE_TO_IBUG68, N_MESH_POINTS, mapping_text
 from facefit.video.detector import FaceLandmarker
 from facefit.video.source import open_video
 
@@ -175,23 +174,15 @@ def main(argv=None) -> None:
           + ", ".join(f"{k}:{check[k]:.1f}" for k in np.argsort(-check[17:])[:5] + 17))
     print(f"landmarks to the fitted model: median {np.median(dist):.2f} mm, "
           f"p95 {np.percentile(dist, 95):.2f} mm, max {dist.max():.2f} mm")
-    sha = hashlib.sha256(np.ascontiguousarray(model.faces, dtype="<i8").tobytes()).hexdigest()
-    lines = [
-        "# MediaPipe face-mesh landmarks 0-467 on facefit's default model, as a triangle of the",
-        "# model (face; its vertices v0 v1 v2) and barycentric weights b0 b1 b2; residual_mm is",
-        "# the distance from the landmark's point on MediaPipe's canonical face to the fitted",
-        "# model. Made by tools/build_mediapipe_mapping.py from MediaPipe's canonical face mesh",
-        "# (mediapipe/modules/face_geometry/data/canonical_face_model.obj, Copyright Google",
-        "# LLC, Apache License 2.0, https://www.apache.org/licenses/LICENSE-2.0) and MediaPipe",
-        f"# 0.10.14's own landmarks on {n_frames} video frames; a derived work of that mesh.",
-        f"# default_faces_sha256={sha}",
-        "landmark,face,v0,v1,v2,b0,b1,b2,residual_mm",
-    ]
-    for i in range(N_MESH_POINTS):
-        v = model.faces[model_fid[i]]
-        lines.append(f"{i},{model_fid[i]},{v[0]},{v[1]},{v[2]},{bary[i, 0]:.7f},"
-                     f"{bary[i, 1]:.7f},{bary[i, 2]:.7f},{dist[i]:.3f}")
-    args.output.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    args.output.write_text(mapping_text(model.faces, model_fid, bary, dist, [
+        "MediaPipe face-mesh landmarks 0-467 on facefit's default model, as a triangle of the",
+        "model (face; its vertices v0 v1 v2) and barycentric weights b0 b1 b2; residual_mm is",
+        "the distance from the landmark's point on MediaPipe's canonical face to the fitted",
+        "model. Made by tools/build_mediapipe_mapping.py from MediaPipe's canonical face mesh",
+        "(mediapipe/modules/face_geometry/data/canonical_face_model.obj, Copyright Google",
+        "LLC, Apache License 2.0, https://www.apache.org/licenses/LICENSE-2.0) and MediaPipe",
+        f"0.10.14's own landmarks on {n_frames} video frames; a derived work of that mesh.",
+    ]), encoding="utf-8")
     print(f"wrote {args.output}")
 
 

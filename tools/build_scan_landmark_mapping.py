@@ -31,7 +31,6 @@ Same input, same output (seeded; rounding to 7 digits).
 from __future__ import annotations
 
 import argparse
-import hashlib
 from pathlib import Path
 
 import igl
@@ -39,7 +38,7 @@ import numpy as np
 
 import facefit
 from facefit.geometry.transforms import Similarity
-from facefit.video.correspondence import N_MESH_POINTS, read_default_mapping
+from facefit.video.correspondence import N_MESH_POINTS, mapping_text, read_default_mapping
 from facefit.video.scan_landmarks import render_and_detect
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,23 +124,15 @@ def main(argv=None) -> None:
     print(f"points never seen: {np.flatnonzero(missing).tolist()}")
     print(f"scatter per point: median {np.median(scatter):.2f} mm, "
           f"p90 {np.percentile(scatter, 90):.2f} mm")
-    sha = hashlib.sha256(np.ascontiguousarray(model.faces, dtype="<i8").tobytes()).hexdigest()
-    lines = [
-        "# MediaPipe face-mesh landmarks 0-467 on grey renderings of facefit's default model,",
-        "# as a triangle of the model (face; its vertices v0 v1 v2) and barycentric weights",
-        "# b0 b1 b2; residual_mm is the median distance of each person's point from it (99:",
-        "# a point never seen, on the silhouette or an eye's rim, left where the video mapping",
-        f"# puts it). Made by tools/build_scan_landmark_mapping.py from {detected_people} people",
-        f"# of the model (seed {args.seed}) and MediaPipe 0.10.14's landmarks on their",
-        "# renderings.",
-        f"# default_faces_sha256={sha}",
-        "landmark,face,v0,v1,v2,b0,b1,b2,residual_mm",
-    ]
-    for i in range(N_MESH_POINTS):
-        v = face_faces[fid[i]]
-        lines.append(f"{i},{face_ids[fid[i]]},{v[0]},{v[1]},{v[2]},{bary[i, 0]:.7f},"
-                     f"{bary[i, 1]:.7f},{bary[i, 2]:.7f},{scatter[i]:.3f}")
-    args.output.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    args.output.write_text(mapping_text(model.faces, face_ids[fid], bary, scatter, [
+        "MediaPipe face-mesh landmarks 0-467 on grey renderings of facefit's default model,",
+        "as a triangle of the model (face; its vertices v0 v1 v2) and barycentric weights",
+        "b0 b1 b2; residual_mm is the median distance of each person's point from it (99:",
+        "a point never seen, on the silhouette or an eye's rim, left where the video mapping",
+        f"puts it). Made by tools/build_scan_landmark_mapping.py from {detected_people} people",
+        f"of the model (seed {args.seed}) and MediaPipe 0.10.14's landmarks on their",
+        "renderings.",
+    ]), encoding="utf-8")
     print(f"wrote {args.output}")
 
 

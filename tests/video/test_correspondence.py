@@ -3,17 +3,22 @@ fallback and models without landmarks."""
 
 from __future__ import annotations
 
+from importlib.resources import files
+
 import numpy as np
 import pytest
 
 import facefit
 from facefit.errors import FacefitError
 from facefit.video.correspondence import (
+    MAPPING_FILE,
     MEDIAPIPE_TO_IBUG68,
     N_MESH_POINTS,
     landmark_correspondence,
+    mapping_text,
     read_default_mapping,
 )
+from facefit.video.scan_landmarks import MAPPING_FILE as SCAN_MAPPING_FILE
 
 
 @pytest.fixture(scope="module")
@@ -75,3 +80,16 @@ def test_other_models_fall_back_to_ibug68_or_fail(model):
                            expression_basis=np.zeros((model.n_vertices, 3, 0)))
     with pytest.raises(FacefitError, match="no landmarks facefit can match"):
         landmark_correspondence(bare)
+
+
+@pytest.mark.parametrize("name", [MAPPING_FILE, SCAN_MAPPING_FILE])
+def test_mapping_text_writes_what_the_reader_reads(model, name):
+    """The tools write the shipped mappings with mapping_text; the rows it writes from what
+    read_default_mapping returns are the shipped file's rows, header hash included."""
+    face_ids, bary, residual, sha = read_default_mapping(name)
+    text = mapping_text(model.faces, face_ids, bary, residual, ["a comment"])
+    shipped = (files("facefit.models") / "data" / name).read_text(encoding="utf-8")
+    rows = [line for line in shipped.splitlines() if not line.startswith("#")]
+    assert [line for line in text.splitlines() if not line.startswith("#")] == rows
+    assert f"# default_faces_sha256={sha}" in text.splitlines()
+    assert text.startswith("# a comment\n")

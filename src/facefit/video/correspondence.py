@@ -160,6 +160,34 @@ def read_default_mapping(name: str = MAPPING_FILE
     return table[:, 1].astype(np.int64), table[:, 5:8], table[:, 8], sha
 
 
+def mapping_text(model_faces: np.ndarray, face_ids: np.ndarray, barycentric: np.ndarray,
+                 residual_mm: np.ndarray, comments: list[str]) -> str:
+    """A mapping file as :func:`read_default_mapping` reads it.
+
+    Parameters
+    ----------
+    model_faces : (F, 3) int
+        The default model's triangles (their SHA-256 goes in the header).
+    face_ids : (468,) int
+        The triangle holding each MediaPipe mesh point.
+    barycentric : (468, 3)
+        The point's weights on that triangle's corners.
+    residual_mm : (468,)
+        Per point, how well the mapping holds (mm); what it means is the caller's to say.
+    comments : list of str
+        The header's description (without ``#``).
+    """
+    faces = np.ascontiguousarray(model_faces, dtype="<i8")
+    lines = [f"# {line}" for line in comments]
+    lines += [f"# default_faces_sha256={_faces_sha256(faces)}",
+              "landmark,face,v0,v1,v2,b0,b1,b2,residual_mm"]
+    for i in range(N_MESH_POINTS):
+        v, b = faces[face_ids[i]], barycentric[i]
+        lines.append(f"{i},{face_ids[i]},{v[0]},{v[1]},{v[2]},{b[0]:.7f},{b[1]:.7f},"
+                     f"{b[2]:.7f},{residual_mm[i]:.3f}")
+    return "\n".join(lines) + "\n"
+
+
 def default_subdivision_level(model: FaceModel, default_sha: str, max_levels: int = 3
                               ) -> int | None:
     """How many midpoint subdivisions separate ``model``'s mesh from the default model's

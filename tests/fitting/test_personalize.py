@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
+from importlib.resources import files
 
 import numpy as np
 import pytest
@@ -30,6 +31,7 @@ from facefit.models import load_model
 from facefit.models.multilinear import hosvd_model
 
 METRES = 1  # index of the scan stored in metres
+EXAMPLES = files("facefit") / "examples"
 FAST = {"pass1_iterations": 6, "unanchored_iterations": 6, "pass2_iterations": 4}
 
 
@@ -351,6 +353,25 @@ def test_an_open_mouth_fitted_shut_is_caught_and_fitted_again(shared_data):
         gt, open_fit.pose.apply(open_fit.personalized_vertices), result.model.faces))["rms"]
     assert rms < 0.6, rms
     assert not open_fit.warnings
+
+
+def test_automatic_landmarks_survive_worker_processes(shared_data, caplog):
+    """MediaPipe runs in the calling process only: a worker forked from a process that has
+    run it crashed when it ran it again (glibc's allocator), and its tasks fell back here."""
+    if importlib.util.find_spec("mediapipe") is None:
+        message = 'mediapipe not installed (pip install "facefit[video]")'
+        if os.environ.get("FACEFIT_REQUIRE_VIDEO"):
+            pytest.fail(message)
+        pytest.skip(message)
+    examples = [EXAMPLES / "neutral.ply", EXAMPLES / "jaw_open.ply"]
+    options = {"unanchored_iterations": 4, "pass2_iterations": 1}
+    here = personalize("default", examples, jobs=1, **options)   # MediaPipe runs here
+    with caplog.at_level(logging.WARNING, logger="facefit"):
+        forked = personalize("default", examples, jobs=2, **options)
+    assert not [r for r in caplog.records if "worker process died" in r.getMessage()]
+    for a, b in zip(here.fits, forked.fits, strict=True):
+        assert a.metrics["automatic_landmarks"] == b.metrics["automatic_landmarks"]
+        assert a.metrics["automatic_landmarks"]["points"] > 200
 
 
 def test_undefined_landmarks_are_skipped(model, person):

@@ -26,7 +26,6 @@ import logging
 import time
 from collections.abc import Sequence
 from os import PathLike
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -67,9 +66,6 @@ from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
-
-if TYPE_CHECKING:
-    from facefit.video.scan_landmarks import ScanLandmarks
 
 log = logging.getLogger(__name__)
 
@@ -337,14 +333,12 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
             progress("align", len(inputs) - len(unmarked) + n, len(inputs))
 
     aligned(0)
-    detect = automatic_landmark_detector(model, opts.auto_landmarks and bool(unmarked))
-
-    def align(item) -> tuple[Similarity, ScanLandmarks | None]:
-        pose = judged_automatic_pose(model, item, settings)
-        return pose, detect(item.scan, pose) if detect else None
-
     # each scan's search is independent and mostly libigl queries, which hold the GIL
-    searched = iter(fork_map(align, unmarked, jobs=jobs, done=aligned))
+    searched = iter(fork_map(lambda item: judged_automatic_pose(model, item, settings),
+                             unmarked, jobs=jobs, done=aligned))
+    # MediaPipe runs here, never in a forked worker: a process forked from one that has
+    # run it crashes when it runs it again (glibc: "unaligned tcache chunk")
+    detect = automatic_landmark_detector(model, opts.auto_landmarks and bool(unmarked))
     states = []
     for k, item in enumerate(inputs):
         state = ScanState(item.name, item.scan, item.index, None, None, None, None,
@@ -354,7 +348,8 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                 model, item.landmarks)
             state.pose = landmark_pose(model, item.landmarks, with_scale=opts.fit_scale)
         else:
-            state.pose, state.auto_landmarks = next(searched)
+            state.pose = next(searched)
+            state.auto_landmarks = detect(item.scan, state.pose) if detect else None
         # the fit may correct the initial scale, not shrink the model onto a patch of the scan
         state.scale_bounds = (state.pose.scale / SCALE_FREEDOM, state.pose.scale * SCALE_FREEDOM)
         states.append(state)

@@ -113,7 +113,9 @@ def mediapipe_available() -> bool:
 
 @functools.cache
 def _landmarker(pid: int):
-    """One MediaPipe landmarker per process (a forked worker builds its own)."""
+    """One MediaPipe landmarker per process. Keyed by the process id, but a process forked
+    from one that has run MediaPipe cannot run it again (it crashes in glibc's allocator):
+    call this in the process that owns the work, never in a forked worker."""
     from facefit.video.detector import FaceLandmarker
 
     return FaceLandmarker(min_detection_confidence=0.3)

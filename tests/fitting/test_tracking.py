@@ -324,6 +324,20 @@ def test_real_scan_tracks_better_with_the_personalised_model(shared_data):
     assert rms["personalized"] < 1.1
 
 
+def test_an_open_mouth_is_not_tracked_shut(shared_data):
+    """A fresh start also tries the jaw open: started closed, the fit of ICT's open-mouth
+    scan settles with the lips rolled in and the chin's skin on the scan's lower lip."""
+    person = shared_data / "bench" / "person011_0"
+    names = ["neutral", "open"]
+    result = personalize("default", [person / f"{n}.ply" for n in names],
+                         [person / f"{n}.lmk68.txt" for n in names],
+                         pass1_iterations=6, pass2_iterations=3)
+    fit = track(result.model, [person / "open.ply"]).frames[0]
+    # measured: median distance over the face 0.10 mm (from a closed start alone: 0.30, the
+    # lips 17 mm from where MediaPipe sees them)
+    assert fit.metrics["fit_to_scan"]["median"] < 0.2, fit.metrics["fit_to_scan"]
+
+
 def test_a_frame_of_another_face_is_flagged_not_hidden(model, tmp_path):
     # Another person (a random identity and 3 mm of detail) tracked with the mean model:
     # the frame is fitted (median 1.15 mm measured, against under 0.1 mm for the model's

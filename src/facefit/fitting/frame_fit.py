@@ -287,14 +287,29 @@ SCREEN_VERTICES = 800
 FINALISTS = 3
 
 
+#: Expression starts (unit: weight) tried from the best pose of a fresh start besides the
+#: neutral one: started closed, a fit of an open-mouth scan can settle with the lips rolled
+#: in and the chin's skin on the scan's lower lip (ICT person011_0's open scan tracked with
+#: its personalised model: median 0.30 mm, lips 17 mm from MediaPipe's; started at jawOpen
+#: 0.3 or 0.6: 0.10 mm, lips 4.4 mm; the closed-mouth held-out scans keep their fits).
+EXPRESSION_STARTS = ({"jawOpen": 0.3},)
+#: An expression start replaces the neutral one's fit only when its score is below this
+#: fraction of it: 0.31 on that open scan; 0.98 on ICT person011_0's held-out test0, whose
+#: fit from the open start is worse against the truth (RMS 0.73 → 0.77 mm).
+EXPRESSION_START_MARGIN = 0.8
+
+
 def best_start(fitter: FrameFitter, index: ClosestPoints, scan: Scan,
-               starts: Sequence[Similarity], *, iterations: int) -> FrameResult:
+               starts: Sequence[Similarity], *, iterations: int,
+               expression_starts: Sequence[dict] = ()) -> FrameResult:
     """Fit from every candidate start and keep the best (:attr:`FrameResult.score`).
 
     Every start gets a short fit on a sparse subset of the face (:data:`SCREEN_VERTICES`
     vertices, :data:`SCREEN_ITERATIONS` iterations); the best :data:`FINALISTS` are then
-    fitted with ``fitter`` for ``iterations``. Raises nothing: a start that does not overlap
-    the frame scores ``inf``.
+    fitted with ``fitter`` for ``iterations``. Each of ``expression_starts`` (weights by
+    unit name; names the model lacks are ignored) is then fitted from the best one's start
+    too, and replaces it when it scores clearly better (:data:`EXPRESSION_START_MARGIN`).
+    Raises nothing: a start that does not overlap the frame scores ``inf``.
     """
     neutral = fitter.model.expression_vector()
     screener = fitter.sparser(SCREEN_VERTICES)
@@ -303,7 +318,23 @@ def best_start(fitter: FrameFitter, index: ClosestPoints, scan: Scan,
     log.debug("candidate starts: scores %s", np.round([r.score for r in results], 3))
     order = [i for i in np.argsort([r.score for r in results])[:FINALISTS]
              if np.isfinite(results[i].median)] or [0]
-    finals = [fitter.fit(index, scan, results[i].pose if np.isfinite(results[i].median)
-                         else starts[i], results[i].expression, None, iterations)
+    begins = [results[i].pose if np.isfinite(results[i].median) else starts[i]
               for i in order]
-    return min(finals, key=lambda r: r.score)
+    finals = [fitter.fit(index, scan, begin, results[i].expression, None, iterations)
+              for begin, i in zip(begins, order, strict=True)]
+    pick = int(np.argmin([r.score for r in finals]))
+    best, begin = finals[pick], begins[pick]
+    names = list(fitter.model.expression_names)
+    for weights in expression_starts:
+        known = {n: w for n, w in weights.items() if n in names}
+        if not known:
+            continue
+        psi = neutral.copy()
+        for name, weight in known.items():
+            psi[names.index(name)] = weight
+        other = fitter.fit(index, scan, begin, psi, None, iterations)
+        # only a clearly better fit: scores within a few % are the same fit, and the
+        # closed start's is then the one to keep
+        if other.score < EXPRESSION_START_MARGIN * best.score:
+            best = other
+    return best

@@ -27,7 +27,12 @@ from facefit._options import KeywordOptions
 from facefit._runtime import with_fitting_runtime
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
-from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
+from facefit.fitting.frame_fit import (
+    EXPRESSION_STARTS,
+    FrameFitter,
+    FrameSettings,
+    best_start,
+)
 from facefit.fitting.initialization import automatic_poses, landmark_pose
 from facefit.fitting.inputs import (
     ScanInput,
@@ -300,7 +305,8 @@ def _track_frame(frame: ScanInput, model: FaceModel, fitter: FrameFitter, opts: 
     if reinitialised:
         starts = _initial_frame_poses(model, frame, opts.fit_scale)
         # a fresh start is a new take: no temporal pull towards the previous frame
-        fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations)
+        fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations,
+                           expression_starts=EXPRESSION_STARTS)
         if result is None or fresh.score < result.score:
             result = fresh
     if not (result.median <= MAX_MEDIAN_MM and result.accepted >= MIN_ACCEPTED):

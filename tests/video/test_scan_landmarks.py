@@ -120,3 +120,13 @@ def test_a_wrong_view_or_a_point_cloud_gives_no_landmarks(mediapipe_installed, m
     assert detect_scan_landmarks(model, scan, pose.compose(flip)) is None
     cloud = Scan.from_arrays(scan.vertices, None, units="mm")
     assert detect_scan_landmarks(model, cloud, pose) is None
+
+
+def test_mediapipe_says_nothing_on_the_terminal(mediapipe_installed, model, example, capfd):
+    # its C++ start-up notes (TFLite's "Created TensorFlow Lite XNNPACK delegate", absl's
+    # "Feedback manager requires ...") bypass Python's logging and land on file descriptor 2
+    scan, pose, _ = example
+    for _ in range(2):
+        assert detect_scan_landmarks(model, scan, pose) is not None
+    err = capfd.readouterr().err
+    assert "TensorFlow Lite" not in err and "Feedback manager" not in err, err

@@ -14,8 +14,11 @@ detection (used when a fit says the landmarks went astray).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
+import os
+import sys
 import time
 import warnings
 
@@ -51,6 +54,25 @@ class Detection:
 
     points: np.ndarray
     score: float | None
+
+
+@contextlib.contextmanager
+def native_stderr_silenced():
+    """Send file descriptor 2 to /dev/null for a moment: MediaPipe's C++ (TFLite, absl)
+    writes its start-up notes ("Created TensorFlow Lite XNNPACK delegate", "Feedback
+    manager requires ...") there, past Python's logging, whenever it builds the graph and
+    runs it the first time (again after a reset). Anything else written to stderr in that
+    moment is lost too, so keep it short."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
 
 
 def import_mediapipe():
@@ -105,7 +127,7 @@ class FaceLandmarker:
                  min_tracking_confidence: float = 0.5):
         SolutionBase, face_mesh = import_mediapipe()
         prefix = "facedetectionshortrangecpu__facedetectionshortrange__facedetection__"
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), native_stderr_silenced():
             warnings.simplefilter("ignore")
             self._graph = SolutionBase(
                 binary_graph_path=face_mesh._BINARYPB_FILE_PATH,
@@ -125,7 +147,9 @@ class FaceLandmarker:
         """Landmarks of the face in ``rgb (H, W, 3) uint8``, or ``None`` without a face."""
         height, width = rgb.shape[:2]
         t0 = time.perf_counter()
-        with warnings.catch_warnings():
+        # the first run prints the C++ start-up notes; later ones print nothing
+        quiet = native_stderr_silenced() if self.calls == 0 else contextlib.nullcontext()
+        with warnings.catch_warnings(), quiet:
             warnings.simplefilter("ignore")
             result = self._graph.process(np.ascontiguousarray(rgb))
         self.seconds += time.perf_counter() - t0

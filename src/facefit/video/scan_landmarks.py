@@ -45,6 +45,7 @@ from facefit.video.correspondence import (
     LandmarkCorrespondence,
     landmark_correspondence,
 )
+from facefit.video.detector import native_stderr_silenced
 
 log = logging.getLogger(__name__)
 
@@ -171,8 +172,9 @@ def render_and_detect(model: FaceModel, vertices: np.ndarray, faces: np.ndarray,
                         margin=VIEW_MARGIN)
     picture = render(vertices, faces, camera=camera, color=(0.75, 0.75, 0.75))
     landmarker = _landmarker(os.getpid())
-    landmarker.reset()   # a still picture: detect, do not track from the last one
-    detection = landmarker(picture.image)
+    with native_stderr_silenced():
+        landmarker.reset()   # a still picture: detect, do not track from the last one
+        detection = landmarker(picture.image)
     if detection is None:
         log.info("%s: MediaPipe found no face in the scan's rendering", name)
         return None

@@ -114,3 +114,24 @@ def test_second_try_is_dropped_when_it_is_no_better(model):
     # the first try's poses and expressions are back
     assert states[0].pose is POSE
     assert states[0].expression is first_expression
+
+
+def test_a_broken_mediapipe_costs_the_check_not_the_fit(model, monkeypatch, caplog):
+    pytest.importorskip("mediapipe")
+    import facefit.video.scan_landmarks as scan_landmarks
+    from facefit.fitting.guidance import automatic_landmark_detector
+
+    calls = []
+
+    def broken(*args):
+        calls.append(args)
+        raise RuntimeError("could not create the graph")
+
+    monkeypatch.setattr(scan_landmarks, "detect_scan_landmarks", broken)
+    detect = automatic_landmark_detector(model, True)
+    with caplog.at_level("WARNING", logger="facefit"):
+        assert detect(None, POSE) is None
+        assert detect(None, POSE) is None          # tried once, then left alone
+    assert len(calls) == 1
+    assert "MediaPipe failed (RuntimeError: could not create the graph)" in caplog.text
+    assert automatic_landmark_detector(model, False) is None

@@ -16,7 +16,6 @@ closer. A scan still beyond the limit is reported (:func:`automatic_landmark_met
 
 from __future__ import annotations
 
-import functools
 import logging
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -63,7 +62,22 @@ def automatic_landmark_detector(model: FaceModel, wanted: bool
     except FacefitError as exc:
         log.info("no automatic landmarks: %s", exc)
         return None
-    return functools.partial(detect_scan_landmarks, model)
+    failed: list[str] = []
+
+    def detect(scan: Scan, pose: Similarity) -> ScanLandmarks | None:
+        # an optional helper: a MediaPipe that cannot start (a broken install, no GL or
+        # protobuf it needs) costs the check, never the fit
+        if failed:
+            return None
+        try:
+            return detect_scan_landmarks(model, scan, pose)
+        except Exception as exc:   # any failure of the optional detector
+            failed.append(str(exc))
+            log.warning("automatic landmarks are off: MediaPipe failed (%s: %s)",
+                        type(exc).__name__, exc)
+            return None
+
+    return detect
 
 
 def automatic_landmark_metrics(model: FaceModel, instance: np.ndarray, pose: Similarity,

@@ -22,8 +22,10 @@ from facefit.render import camera_for, render
 from facefit.video.scan_landmarks import (
     MAPPING_FILE,
     detect_scan_landmarks,
+    front_surface,
     lift_pixels,
     scan_correspondence,
+    view_camera,
 )
 
 EXAMPLES = files("facefit") / "examples"
@@ -113,13 +115,39 @@ def test_detects_the_example_scan_where_its_truth_is(mediapipe_installed, model,
     assert np.percentile(error, 90) < 8.0
 
 
-def test_a_wrong_view_or_a_point_cloud_gives_no_landmarks(mediapipe_installed, model, example):
+def test_a_wrong_view_gives_no_landmarks(mediapipe_installed, model, example):
     scan, pose, _ = example
     # the head upside down in the picture: MediaPipe may "see" a face, not this one
     flip = Similarity(1.0, np.diag([-1.0, -1.0, 1.0]), np.zeros(3))
     assert detect_scan_landmarks(model, scan, pose.compose(flip)) is None
+    # from behind: the inside of the shell
+    behind = Similarity(1.0, np.diag([-1.0, 1.0, -1.0]), np.zeros(3))
+    assert detect_scan_landmarks(model, scan, pose.compose(behind)) is None
+
+
+def test_a_point_cloud_gets_landmarks_as_its_mesh_does(mediapipe_installed, model, example):
+    scan, pose, identity = example
     cloud = Scan.from_arrays(scan.vertices, None, units="mm")
-    assert detect_scan_landmarks(model, cloud, pose) is None
+    marks = detect_scan_landmarks(model, cloud, pose)
+    assert marks is not None and len(marks) > 200
+    truth = pose.apply(model.instance(identity))
+    error = np.linalg.norm(marks.points - np.einsum("lc,lcd->ld", marks.barycentric,
+                                                    truth[marks.triangles]), axis=1)
+    # measured: 257 points, median 3.2 mm, p90 5.3 mm (the mesh: 3.9 / 6.4)
+    assert np.median(error) < 5.0 and np.percentile(error, 90) < 8.0
+
+
+def test_front_surface_keeps_what_the_camera_sees(model):
+    camera = view_camera(model)
+    faces = front_surface(model.mean, camera)
+    used = np.unique(faces)
+    toward = np.zeros(model.n_vertices, bool)
+    toward[used] = True
+    # the face is seen, the back of the head is not
+    face = model.regions["face"]
+    assert toward[face].mean() > 0.8
+    behind = model.mean[:, 2] < model.mean[:, 2].min() + 30.0
+    assert not toward[behind].any()
 
 
 def test_mediapipe_says_nothing_on_the_terminal(mediapipe_installed, model, example, capfd):

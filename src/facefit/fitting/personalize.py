@@ -153,7 +153,7 @@ class PersonalizeOptions(KeywordOptions):
         (:mod:`facefit.fitting.correctives`; linear models). The training scans' weights
         stay as fitted.
     auto_landmarks : bool
-        Detect landmarks on every mesh scan given without any (MediaPipe's face mesh on a
+        Detect landmarks on every scan given without any (MediaPipe's face mesh on a
         rendering of the aligned scan, :mod:`facefit.video.scan_landmarks`; needs the
         ``[video]`` extra, and is skipped without it). They check pass 1: when a scan's
         fitted lips lie far from them (a mouth closed over an open one), pass 1 runs again,

@@ -21,8 +21,9 @@ turned upside down lies 16 mm and more away), and each point must land on the sc
 from its holes and borders, no farther behind than MediaPipe's depth allows (not seen
 through a hole).
 
-Needs the ``[video]`` extra (MediaPipe); :func:`mediapipe_available` says whether it is
-installed. Point clouds have no surface to render and get no automatic landmarks.
+A point cloud is rendered through the triangles of its points the camera sees
+(:func:`front_surface`). Needs the ``[video]`` extra (MediaPipe); :func:`mediapipe_available`
+says whether it is installed.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from facefit.errors import FacefitError
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
-from facefit.render import camera_for, render
+from facefit.render import Camera, camera_for, render
 from facefit.video.correspondence import (
     N_MESH_POINTS,
     LandmarkCorrespondence,
@@ -59,9 +60,9 @@ VIEW_PIXELS = 512
 #: Free border around the model's face region in the rendering (fraction of the side).
 VIEW_MARGIN = 0.12
 #: Least rank correlation between MediaPipe's predicted and the rendered depth of the points:
-#: measured 0.44-0.93 for true views of the example and bench scans, -0.83 to -0.96 for the
-#: inside of the same shells.
-MIN_DEPTH_CORRELATION = 0.2
+#: measured 0.17-0.93 for true views of the example and bench scans (meshes and clouds),
+#: -0.83 to -0.96 for the inside of the same shells.
+MIN_DEPTH_CORRELATION = 0.0
 #: MediaPipe points that say which way up the face is: forehead top, chin, the outer
 #: corners of the subject's right and left eye.
 FOREHEAD, CHIN, RIGHT_EYE, LEFT_EYE = 10, 152, 33, 263
@@ -80,6 +81,11 @@ MAX_DEPTH_STEP_MM = 4.0
 #: Largest gap (mm) between a point's rendered depth and MediaPipe's predicted depth (mapped
 #: to the rendering's by a least-squares line): a point seen through a hole lands far behind.
 MAX_DEPTH_RESIDUAL_MM = 10.0
+#: A cloud's point is on the surface the camera sees when it lies within this depth (mm) of
+#: the nearest point in its part of the picture.
+FRONT_DEPTH_MM = 5.0
+#: Triangles over a cloud with an edge longer than this many median edges span a gap.
+MAX_EDGE_FACTOR = 3.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,6 +152,43 @@ def lift_pixels(rendering, xy: np.ndarray) -> np.ndarray:
     return points
 
 
+def view_camera(model: FaceModel) -> Camera:
+    """The camera MediaPipe's picture is taken with: the model's face from the front."""
+    region = model.regions.get("face")
+    framed = model.mean if region is None else model.mean[region]
+    return camera_for(framed, view="front", width=VIEW_PIXELS, height=VIEW_PIXELS,
+                      margin=VIEW_MARGIN)
+
+
+def front_surface(points: np.ndarray, camera: Camera) -> np.ndarray:
+    """Triangles ``(F, 3)`` over the points of a cloud ``(P, 3)`` that ``camera`` sees.
+
+    A point is seen when it lies within :data:`FRONT_DEPTH_MM` of the nearest point in its
+    cell of the picture (4 × 4 pixels), which drops the back of the head and what is behind
+    the face; the seen points are triangulated in the picture's plane (Delaunay) and
+    triangles with an edge longer than :data:`MAX_EDGE_FACTOR` times the median edge are
+    dropped (they span a hole or the outline).
+    """
+    from scipy.spatial import Delaunay
+
+    xy, depth = camera.project(points)
+    inside = np.all((xy >= 0) & (xy < [camera.width, camera.height]), axis=1)
+    ids = np.flatnonzero(inside)
+    if len(ids) < 3:
+        return np.zeros((0, 3), dtype=np.int64)
+    cell = (xy[ids] // 4).astype(np.int64)
+    key = cell[:, 1] * (camera.width // 4 + 1) + cell[:, 0]
+    nearest = np.full(key.max() + 1, np.inf)
+    np.minimum.at(nearest, key, depth[ids])
+    ids = ids[depth[ids] <= nearest[key] + FRONT_DEPTH_MM]
+    if len(ids) < 3:
+        return np.zeros((0, 3), dtype=np.int64)
+    triangles = ids[Delaunay(xy[ids]).simplices]
+    edges = np.linalg.norm(points[triangles] - points[np.roll(triangles, 1, axis=1)], axis=2)
+    longest = edges.max(axis=1)
+    return triangles[longest <= MAX_EDGE_FACTOR * np.median(edges)].astype(np.int64)
+
+
 def render_and_detect(model: FaceModel, vertices: np.ndarray, faces: np.ndarray,
                       name: str = "scan") -> tuple[np.ndarray, np.ndarray] | None:
     """MediaPipe's mesh points on a surface in the model frame, seen from the model's front.
@@ -166,10 +209,7 @@ def render_and_detect(model: FaceModel, vertices: np.ndarray, faces: np.ndarray,
         borders, model frame (mm); ``None`` when MediaPipe finds no face, the face it finds
         is not upright or not the surface's (depth check), or fewer than 20 points land.
     """
-    region = model.regions.get("face")
-    framed = model.mean if region is None else model.mean[region]
-    camera = camera_for(framed, view="front", width=VIEW_PIXELS, height=VIEW_PIXELS,
-                        margin=VIEW_MARGIN)
+    camera = view_camera(model)
     picture = render(vertices, faces, camera=camera, color=(0.75, 0.75, 0.75))
     landmarker = _landmarker(os.getpid())
     with native_stderr_silenced():
@@ -221,26 +261,27 @@ def detect_scan_landmarks(model: FaceModel, scan: Scan, pose: Similarity
         The default model or one derived from it (for those the mapping of MediaPipe's mesh
         on renderings, :data:`MAPPING_FILE`, is known).
     scan : Scan
-        A mesh (mm).
+        A mesh or a point cloud (mm).
     pose : Similarity
         Model frame → scan frame, roughly right (the automatic alignment's).
 
     Returns
     -------
     ScanLandmarks or None
-        ``None`` for a point cloud, when :func:`render_and_detect` finds nothing, or when
-        what it finds lies far from the posed model (:data:`MAX_MEDIAN_OFFSET_MM`).
+        ``None`` when :func:`render_and_detect` finds nothing, or when what it finds lies
+        far from the posed model (:data:`MAX_MEDIAN_OFFSET_MM`).
 
     Raises
     ------
     FacefitError
         When MediaPipe is not installed or the model is not derived from the default model.
     """
-    if scan.is_point_cloud:
-        return None
     correspondence = scan_correspondence(model)
-    found = render_and_detect(model, pose.inverse().apply(scan.vertices), scan.faces,
-                              str(scan.path or "scan"))
+    vertices = pose.inverse().apply(scan.vertices)
+    faces = front_surface(vertices, view_camera(model)) if scan.is_point_cloud else scan.faces
+    if len(faces) == 0:
+        return None
+    found = render_and_detect(model, vertices, faces, str(scan.path or "scan"))
     if found is None:
         return None
     ids, points = found

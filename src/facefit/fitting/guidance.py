@@ -11,7 +11,9 @@ are a check first: after pass 1, a scan whose fitted lips lie more than
 :data:`MAX_LIP_RESIDUAL_MM` from where MediaPipe sees them is a misfit, and pass 1 is run
 again from the start, pulled by every scan's automatic landmarks with a weight that decays
 to nothing over the pass; the second try is kept when it brings the worst scan's lips
-closer. A scan still beyond the limit is reported (:func:`automatic_landmark_metrics`).
+closer. Every scan's distances to its automatic landmarks go into its metrics
+(:func:`automatic_landmark_metrics`), and a scan still beyond the limit gets a warning
+(:func:`automatic_landmark_warning`).
 """
 
 from __future__ import annotations

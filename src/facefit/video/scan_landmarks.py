@@ -7,11 +7,10 @@ scan through the rendering's depth buffer. Through the shipped mapping of MediaP
 onto the model (:mod:`facefit.video.correspondence`) every lifted point then pairs a scan
 point with a point on a model triangle.
 
-These are not precise landmarks (measured on the ICT bench scans: about 2 mm at the nose,
-3–4 mm at the eyes and mouth, 6–8 mm at the brows, where MediaPipe and the model disagree
-most about where a brow is), but they are never 20 mm wrong the way a surface fit that has
-closed an open mouth is, so personalisation uses them as a weak, robust anchor that only
-guides the start of pass 1 (:class:`facefit.fitting.personalize.PersonalizeOptions`).
+These are not precise landmarks (against the exact truth of the 18 bench_default scans:
+2.8 mm median, 6.0 mm p90; ``benchmarks/bench_scan_landmarks.py``), but they are never
+20 mm wrong the way a surface fit that has closed an open mouth is, so personalisation uses
+them to check pass 1 and to guide a second try (:mod:`facefit.fitting.guidance`).
 
 Four checks turn away a false detection: the face MediaPipe finds must be upright (the scan
 is rendered with the model's up as the picture's up), its predicted depth must correlate
@@ -101,7 +100,8 @@ class ScanLandmarks:
     barycentric : (L, 3) float64
         Its weights on those vertices (rows sum to 1).
     weights : (L,) float64
-        Relative confidence (lower where MediaPipe's mesh and the model disagree).
+        Relative confidence: lower for points whose place scattered more over the
+        calibration's people (the mapping's ``residual_mm``).
     """
 
     points: np.ndarray

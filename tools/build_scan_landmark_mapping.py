@@ -61,11 +61,11 @@ def random_person(model, rng) -> tuple[np.ndarray, np.ndarray]:
 
 
 def random_turn(centre: np.ndarray, rng, degrees: float = 8.0) -> Similarity:
+    """A rotation by up to ``degrees`` about a random axis through ``centre``."""
     axis = rng.normal(size=3)
     angle = np.radians(rng.uniform(0.0, degrees))
-    k = axis / np.linalg.norm(axis)
-    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    rotation = np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+    rotation = Similarity.from_rotvec(1.0, angle * axis / np.linalg.norm(axis),
+                                      np.zeros(3)).rotation
     return Similarity(1.0, rotation, centre - rotation @ centre)
 
 

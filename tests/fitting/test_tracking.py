@@ -333,8 +333,8 @@ def test_an_open_mouth_is_not_tracked_shut(shared_data):
                          [person / f"{n}.lmk68.txt" for n in names],
                          pass1_iterations=6, pass2_iterations=3)
     fit = track(result.model, [person / "open.ply"]).frames[0]
-    # measured: median distance over the face 0.10 mm (from a closed start alone: 0.30, the
-    # lips 17 mm from where MediaPipe sees them)
+    # measured: median distance over the face 0.099 mm (from a closed start alone: 0.322,
+    # with the lips 17 mm from where MediaPipe sees them)
     assert fit.metrics["fit_to_scan"]["median"] < 0.2, fit.metrics["fit_to_scan"]
 
 

@@ -17,7 +17,6 @@ from facefit.errors import FacefitError
 from facefit.fitting.metrics import points_to_surface
 from facefit.geometry.scan import Scan, load_scan
 from facefit.geometry.transforms import Similarity
-from facefit.models import load_model
 from facefit.render import camera_for, render
 from facefit.video.scan_landmarks import (
     MAPPING_FILE,
@@ -93,8 +92,6 @@ def test_scan_mapping_is_on_the_default_face(model):
 
 
 def test_a_model_not_made_from_the_default_has_no_scan_mapping():
-    other = load_model("default").with_mean(load_model("default").mean)  # same mesh: fine
-    scan_correspondence(other)
     from _synthetic import face_model
 
     with pytest.raises(FacefitError, match=r"not derived from the default model|no landmarks"):

@@ -324,14 +324,12 @@ def best_start(fitter: FrameFitter, index: ClosestPoints, scan: Scan,
               for begin, i in zip(begins, order, strict=True)]
     pick = int(np.argmin([r.score for r in finals]))
     best, begin = finals[pick], begins[pick]
-    names = list(fitter.model.expression_names)
+    names = set(fitter.model.expression_names)
     for weights in expression_starts:
         known = {n: w for n, w in weights.items() if n in names}
         if not known:
             continue
-        psi = neutral.copy()
-        for name, weight in known.items():
-            psi[names.index(name)] = weight
+        psi = fitter.model.expression_vector(known)
         other = fitter.fit(index, scan, begin, psi, None, iterations)
         # only a clearly better fit: scores within a few % are the same fit, and the
         # closed start's is then the one to keep

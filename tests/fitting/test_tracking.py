@@ -381,3 +381,26 @@ def test_cloud_frames_give_what_their_full_normals_and_rims_give(model, tmp_path
     # a warm frame asked for the normals of the points near the face only
     cloud = lazy.frames[-1].scan.neighbourhoods
     assert 0 < np.count_nonzero(cloud._known) < 0.8 * len(cloud)
+
+
+def test_mesh_frames_get_their_detail_clouds_by_choice(model):
+    """The tracked mesh of a scan takes what the weights cannot form (smooth detail along
+    the normals); the weights and pose are those of the model's fit either way."""
+    bump = person_detail(model, 1.5)
+    pose = Similarity.from_rotvec(1.0, [0.1, 0.3, 0.0], [5.0, -3.0, 20.0])
+    vertices, faces = subdivide(pose.apply(model.mean + bump), model.faces, 1)
+    mesh = Scan.from_arrays(vertices, faces)
+    with_detail = track(model, [mesh]).frames[0]
+    plain = track(model, [mesh], detail=False).frames[0]
+    np.testing.assert_array_equal(with_detail.expression, plain.expression)
+    np.testing.assert_array_equal(with_detail.pose.matrix, plain.pose.matrix)
+    assert plain.detail is None and "model_fit_to_scan" not in plain.metrics
+    assert with_detail.metrics["model_fit_to_scan"] == plain.metrics["fit_to_scan"]
+    # measured: RMS 0.020 mm with the detail, 0.188 without
+    assert with_detail.metrics["fit_to_scan"]["rms"] < 0.3 * plain.metrics["fit_to_scan"]["rms"]
+    assert with_detail.detail.shape == (model.n_vertices,)
+    # a point cloud is tracked at video rate: its mesh is the model's fit unless asked
+    cloud = Scan.from_arrays(vertices)
+    assert track(model, [cloud]).frames[0].detail is None
+    asked = track(model, [cloud], detail=True).frames[0]
+    assert asked.metrics["fit_to_scan"]["rms"] < asked.metrics["model_fit_to_scan"]["rms"]

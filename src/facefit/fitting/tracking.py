@@ -27,6 +27,7 @@ from facefit._options import KeywordOptions
 from facefit._runtime import with_fitting_runtime
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
+from facefit.fitting.frame_detail import FrameDetail
 from facefit.fitting.frame_fit import (
     EXPRESSION_STARTS,
     FrameFitter,
@@ -68,6 +69,10 @@ PLAUSIBLE_ACCEPTED = 0.6
 #: the next frame and measures the last fit, is then the slower one (20k-point clouds:
 #: 17.6 frames/s with one, 15.8 with two, 12.1 with three).
 HINT_NEIGHBOURS = 1
+
+#: Correspondence updates of a frame's detail (:meth:`FrameDetail.offsets`). ICT
+#: person011_0's held-out scans: 1 / 2 give 0.39 / 0.36 mm and 0.32 / 0.30 mm RMS.
+DETAIL_UPDATES = 2
 
 @dataclasses.dataclass(frozen=True)
 class TrackOptions(KeywordOptions):
@@ -113,6 +118,14 @@ class TrackOptions(KeywordOptions):
     fit_scale : bool
         Estimate a scale besides the rigid pose (frames in unknown units); by default the
         pose is rigid in millimetres and the model's identity carries the size.
+    detail : bool or None
+        Give each frame's mesh the smooth offsets along its normals that take it onto the
+        frame (:mod:`facefit.fitting.frame_detail`): what the expression weights cannot
+        form. The weights, the pose and the plausibility checks are those of the model's
+        fit alone; off, the mesh is that fit (what a rig driven by the weights shows).
+        ``None`` (default): for frames that are triangle meshes (scans), not for point
+        clouds, which are tracked at video rate (20k-point clouds: 29 frames/s without,
+        14 with, as the detail costs about 30 ms a frame).
     """
 
     iterations: int = 4
@@ -128,6 +141,7 @@ class TrackOptions(KeywordOptions):
     expression_sparsity: float = 3.0
     frozen_expressions: tuple[str, ...] = DEFAULT_FROZEN_EXPRESSIONS
     fit_scale: bool = False
+    detail: bool | None = None
 
     def frame_settings(self) -> FrameSettings:
         return FrameSettings(
@@ -153,15 +167,19 @@ class FrameFit:
         Model frame → frame (mm).
     expression : (n_ex,)
     vertices : (N, 3)
-        The fitted mesh in the model frame (mm).
+        The tracked mesh in the model frame (mm): the model's fit plus ``detail``.
     metrics : dict
-        ``fit_to_scan``: distance statistics (mm) over the face vertices that carry the
-        data term; ``reinitialised``: whether the frame was aligned afresh instead of
-        warm-started; ``seconds``: wall time the frame took in the tracking loop (its
-        reading and these distances are computed beside the previous and the next fit,
-        in a second thread; waiting for them is included).
+        ``fit_to_scan``: distance statistics (mm) of ``vertices`` over the face vertices
+        that carry the data term; ``model_fit_to_scan``: the same for the model's fit
+        alone (present with detail); ``reinitialised``: whether the frame was aligned
+        afresh instead of warm-started; ``seconds``: wall time the frame took in the
+        tracking loop (its reading, its detail and these distances are computed beside
+        the previous and the next fit, in a second thread; waiting for them is included).
     warnings : list of str
         Why the fit looks implausible, if it does (it is kept all the same).
+    detail : (N,) float32, optional
+        The offsets (mm) along the normals of the model's fit that ``vertices`` adds to
+        it (:class:`facefit.fitting.frame_detail.FrameDetail`); None without detail.
     """
 
     name: str
@@ -171,6 +189,7 @@ class FrameFit:
     vertices: np.ndarray
     metrics: dict
     warnings: list[str] = dataclasses.field(default_factory=list)
+    detail: np.ndarray | None = None
 
     def vertices_in_scan_units(self) -> np.ndarray:
         """The fitted mesh ``(N, 3)`` in the frame's own frame and file units."""
@@ -241,6 +260,7 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
                                 f"frames; give one per frame")
     fitter = FrameFitter(model, opts.frame_settings())
     t_start = time.perf_counter()
+    detail: FrameDetail | None = None   # factorised for the first frame that wants it
     warnings: list[str] = []
     pose: Similarity | None = None
     psi = model.expression_vector()
@@ -264,10 +284,16 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
             fit.metrics["seconds"] = time.perf_counter() - t0
             pose, psi = fit.pose, fit.expression
             warnings.extend(fit.warnings)
+            frame_detail = None
+            if _wants_detail(opts.detail, frame.scan):
+                detail = detail or FrameDetail(model.mean, model.faces, fitter.subset,
+                                               max_angle_deg=opts.max_angle_deg)
+                frame_detail = detail
             if k + 1 < len(sources) and not ahead.done():
-                finished.append(_measure_frame(fit, frame.index, fitter))
+                finished.append(_measure_frame(fit, frame.index, fitter, frame_detail))
             else:
-                finished.append(helper.submit(_measure_frame, fit, frame.index, fitter))
+                finished.append(helper.submit(_measure_frame, fit, frame.index, fitter,
+                                              frame_detail))
             if progress:
                 progress("tracking", k + 1, len(sources))
         fits = [done.result() if isinstance(done, Future) else done for done in finished]
@@ -329,14 +355,30 @@ def _track_frame(frame: ScanInput, model: FaceModel, fitter: FrameFitter, opts: 
                     {"reinitialised": reinitialised}, frame_warnings)
 
 
-def _measure_frame(fit: FrameFit, index: ClosestPoints, fitter: FrameFitter) -> FrameFit:
-    """``fit`` with its mesh and its ``fit_to_scan`` distances (first in its metrics)."""
+def _measure_frame(fit: FrameFit, index: ClosestPoints, fitter: FrameFitter,
+                   detail: FrameDetail | None) -> FrameFit:
+    """``fit`` with its mesh (with ``detail``, unless None) and the distances of the mesh
+    and of the model's fit alone (first in its metrics)."""
+    def summary(vertices: np.ndarray) -> dict:
+        # on the data subset: the summary of what was fitted, at a quarter of the queries
+        return distance_summary(fit_to_scan_distances(
+            index, fit.pose.apply(vertices[fitter.subset]), fitter.sub_candidates))
+
     fit.vertices = fitter.instance(fit.expression)
-    # on the data subset: the summary of what was fitted, at a quarter of the queries
-    errors = fit_to_scan_distances(index, fit.pose.apply(fit.vertices[fitter.subset]),
-                                   fitter.sub_candidates)
-    fit.metrics = {"fit_to_scan": distance_summary(errors), **fit.metrics}
+    measured = {}
+    if detail is not None:
+        measured["model_fit_to_scan"] = summary(fit.vertices)
+        offsets, normals = detail.offsets(fit.vertices, fit.pose, index,
+                                          iterations=DETAIL_UPDATES)
+        fit.vertices = fit.vertices + offsets[:, None] * normals
+        fit.detail = offsets.astype(np.float32)
+    fit.metrics = {"fit_to_scan": summary(fit.vertices), **measured, **fit.metrics}
     return fit
+
+
+def _wants_detail(detail: bool | None, scan: Scan) -> bool:
+    """Whether a frame's mesh gets its detail (:attr:`TrackOptions.detail`)."""
+    return detail if detail is not None else not scan.is_point_cloud
 
 
 def _plausible(result, max_median: float) -> bool:

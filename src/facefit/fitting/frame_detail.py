@@ -1,0 +1,128 @@
+"""Per-frame surface detail: what a tracked frame shows beyond the model's expressions.
+
+Tracking fits a frame's pose and expression weights, which are what drives a rig. The
+personalised model still cannot form every expression of a person exactly: it learnt the
+person's own shapes only for the expressions of the training scans, and a held-out
+expression of a person made by another model (ICT-FaceKit's bench) stays 0.64–0.73 mm RMS
+from the scan. The mesh written for each frame therefore carries that residual as a smooth
+offset along the fitted mesh's normals, the same kind of field personalisation gives ``U*``
+(:func:`facefit.fitting.joint.normal_offset_step`): one scalar per vertex along its normal,
+so the detail cannot slide a feature along the surface; where a vertex sees the model, it
+stays with the model's correspondence.
+
+The system is that of personalisation's smooth limit with the data weights replaced by 1
+on every face vertex (0 elsewhere): a vertex without an accepted pair (a hole, a border,
+an outlier) is held at its model position rather than left free, which is what a region
+the frame does not show should do, and the matrix no longer depends on the frame, so it is
+factorised once per model and a frame costs its correspondences and one solve.
+
+Measured (ICT person011_0, the model personalised with landmarks, its held-out scans
+tracked): RMS at the noise-free truth 0.732 / 0.641 mm without detail, 0.37 / 0.31 with one
+solve, 0.33 / 0.27 with two; the exact bench's held-out scans (dperson021_0): vertex error
+against the truth 0.355 / 0.336 mm median without, 0.355 / 0.332 with (the detail moves
+vertices along the normal only, the correspondence stays).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from facefit.fitting.correctives import RESIDUAL_MAX_DISTANCE_MM
+from facefit.fitting.correspondences import find_correspondences
+from facefit.fitting.energies import detail_operator
+from facefit.fitting.solver import factor_spd
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.mesh import vertex_normals
+from facefit.geometry.transforms import Similarity
+
+__all__ = ["DETAIL_SMOOTHNESS", "FrameDetail"]
+
+#: ``ω`` of ``ω ‖L s‖²`` against a data weight of 1 per data vertex (``L`` the
+#: row-normalised cotangent Laplacian). Measured on ICT person011_0's held-out scans with
+#: the tracking fit's 4,000 data vertices, two updates: ω = 1 gives 0.385 / 0.314 mm RMS,
+#: 2 gives 0.38 / 0.316 with a third solve per update (without it, 2 is worse than 1).
+DETAIL_SMOOTHNESS = 1.0
+
+#: Weight of ``‖s‖²`` (keeps vertices far from any data, e.g. the back of the head, at 0).
+OFFSET_WEIGHT = 1e-3
+
+
+class FrameDetail:
+    """The smooth normal offsets that take fitted meshes of one model onto their frames.
+
+    Parameters
+    ----------
+    mean : (N, 3)
+        The model's mean mesh (mm), whose Laplacian is the smoothness operator.
+    faces : (F, 3) int
+        The model's triangles.
+    data_vertices : (D,) int
+        The vertices matched with the frame (e.g. the tracking fit's even subset of the
+        face, without masked regions such as the eye and mouth cavities); the others
+        follow them smoothly.
+    smoothness : float, keyword-only
+        ``ω`` (see :data:`DETAIL_SMOOTHNESS`).
+    max_distance : float, keyword-only
+        Largest accepted distance (mm) of a vertex to its frame target; by default that of
+        the residuals the expression correctives learn from, which an expression the
+        model cannot form can exceed the fit's own threshold by.
+    max_angle_deg : float, keyword-only
+        Largest accepted angle between model and frame normals.
+    """
+
+    def __init__(self, mean: np.ndarray, faces: np.ndarray, data_vertices: np.ndarray, *,
+                 smoothness: float = DETAIL_SMOOTHNESS,
+                 max_distance: float = RESIDUAL_MAX_DISTANCE_MM, max_angle_deg: float = 60.0):
+        if not smoothness > 0:
+            raise ValueError(f"smoothness must be positive, got {smoothness}")
+        self.faces = np.asarray(faces)
+        self.data_vertices = np.asarray(data_vertices, dtype=np.int64)
+        self.max_distance = float(max_distance)
+        self.max_angle_deg = float(max_angle_deg)
+        lap = detail_operator(np.asarray(mean, dtype=np.float64), self.faces)
+        diagonal = np.full(len(lap.indptr) - 1, OFFSET_WEIGHT)
+        diagonal[self.data_vertices] += 1.0
+        self._solve = factor_spd((smoothness * (lap.T @ lap) + sp.diags(diagonal)).tocsr())
+
+    def offsets(self, vertices: np.ndarray, pose: Similarity, index: ClosestPoints, *,
+                iterations: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Offsets that move ``vertices`` onto the frame, along their normals.
+
+        Parameters
+        ----------
+        vertices : (N, 3)
+            The fitted mesh, model frame (mm).
+        pose : Similarity
+            Model frame → frame (mm).
+        index : ClosestPoints
+            The frame's closest-point index (frame coordinates, mm).
+        iterations : int, keyword-only
+            Solves, each from the correspondences of the mesh the last one moved.
+
+        Returns
+        -------
+        offsets : (N,)
+            Signed distances (mm) along ``normals``.
+        normals : (N, 3)
+            Unit vertex normals of ``vertices``, the directions of the offsets.
+        """
+        x = np.asarray(vertices, dtype=np.float64)
+        normals = vertex_normals(x, self.faces)
+        ids = self.data_vertices
+        total = np.zeros(len(x))
+        rhs = np.zeros(len(x))
+        for _ in range(iterations):
+            moved = x[ids] + total[ids, None] * normals[ids]
+            pairs = find_correspondences(
+                moved, normals[ids], pose, index, candidates=np.ones(len(ids), dtype=bool),
+                max_distance=self.max_distance, max_angle_deg=self.max_angle_deg,
+                unsigned_normals=index.is_point_cloud)
+            # each accepted vertex's signed distance along its normal from its model
+            # position to its target: the field is solved whole, smooth as a whole
+            along = np.einsum("ij,ij->i", normals[ids], pairs.targets - moved) + total[ids]
+            # a vertex without a pair keeps its last offset (0 at first): a hole or a
+            # border is followed smoothly instead of pulled back to the model
+            rhs[ids] = np.where(pairs.weights > 0, along, total[ids])
+            total = self._solve(rhs)
+        return total, normals

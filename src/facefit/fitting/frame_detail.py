@@ -5,22 +5,25 @@ personalised model still cannot form every expression of a person exactly: it le
 person's own shapes only for the expressions of the training scans, and a held-out
 expression of a person made by another model (ICT-FaceKit's bench) stays 0.64–0.73 mm RMS
 from the scan. The mesh written for each frame therefore carries that residual as a smooth
-offset along the fitted mesh's normals, the same kind of field personalisation gives ``U*``
-(:func:`facefit.fitting.joint.normal_offset_step`): one scalar per vertex along its normal,
-so the detail cannot slide a feature along the surface; where a vertex sees the model, it
-stays with the model's correspondence.
+offset along the fitted mesh's normals, the kind of field personalisation gives ``U*``: one
+scalar per vertex along its normal, so the detail cannot slide a feature along the surface
+and each vertex keeps the model's correspondence.
 
-The system is that of personalisation's smooth limit with the data weights replaced by 1
-on every face vertex (0 elsewhere): a vertex without an accepted pair (a hole, a border,
-an outlier) is held at its model position rather than left free, which is what a region
-the frame does not show should do, and the matrix no longer depends on the frame, so it is
-factorised once per model and a frame costs its correspondences and one solve.
+``min_s Σ_{i∈D} (s_i − r_i)² + ω ‖L s‖² + μ ‖s‖²`` over the offsets ``s`` ``(N,)``, with
+``r_i`` the distance along vertex ``i``'s normal to its target on the frame, ``D`` the
+tracking fit's data vertices (an even subset of the face) and ``L`` the row-normalised
+cotangent Laplacian; the rest of the mesh follows them smoothly. A data vertex without an
+accepted pair (over a hole, past the frame's border, an outlier) is held at its last
+offset (the model's position at first) instead of dropped, so the matrix does not depend
+on the frame: it is factorised once per model, and a frame costs its correspondences (on
+the data vertices) and one solve per update.
 
-Measured (ICT person011_0, the model personalised with landmarks, its held-out scans
-tracked): RMS at the noise-free truth 0.732 / 0.641 mm without detail, 0.37 / 0.31 with one
-solve, 0.33 / 0.27 with two; the exact bench's held-out scans (dperson021_0): vertex error
-against the truth 0.355 / 0.336 mm median without, 0.355 / 0.332 with (the detail moves
-vertices along the normal only, the correspondence stays).
+Measured through ``facefit track`` (ICT person011_0, the model personalised with
+landmarks, its two held-out scans): RMS at the noise-free truth 0.732 / 0.641 mm without
+detail, 0.385 / 0.314 with it; the identity-only model 1.11 / 0.97 → 0.71 / 0.55. The exact
+bench's held-out scans (dperson021_0): vertex error against the truth 0.355 / 0.336 mm
+median without, 0.358 / 0.337 with (the detail moves vertices along the normals only).
+Cost: about 25 ms a frame on the 17k-vertex personalised model.
 """
 
 from __future__ import annotations
@@ -40,8 +43,9 @@ __all__ = ["DETAIL_SMOOTHNESS", "FrameDetail"]
 
 #: ``ω`` of ``ω ‖L s‖²`` against a data weight of 1 per data vertex (``L`` the
 #: row-normalised cotangent Laplacian). Measured on ICT person011_0's held-out scans with
-#: the tracking fit's 4,000 data vertices, two updates: ω = 1 gives 0.385 / 0.314 mm RMS,
-#: 2 gives 0.38 / 0.316 with a third solve per update (without it, 2 is worse than 1).
+#: the tracking fit's 4,000 data vertices: two updates at ω = 1 give 0.385 / 0.314 mm RMS
+#: (one update at ω = 2: 0.421 / 0.332; an extra solve per update that frees the
+#: unmatched vertices: 0.377 / 0.312, not worth its 4 ms).
 DETAIL_SMOOTHNESS = 1.0
 
 #: Weight of ``‖s‖²`` (keeps vertices far from any data, e.g. the back of the head, at 0).

@@ -70,8 +70,8 @@ PLAUSIBLE_ACCEPTED = 0.6
 #: 17.6 frames/s with one, 15.8 with two, 12.1 with three).
 HINT_NEIGHBOURS = 1
 
-#: Correspondence updates of a frame's detail (:meth:`FrameDetail.offsets`). ICT
-#: person011_0's held-out scans: 1 / 2 give 0.39 / 0.36 mm and 0.32 / 0.30 mm RMS.
+#: Correspondence updates of a frame's detail (:meth:`FrameDetail.offsets`); see
+#: :data:`facefit.fitting.frame_detail.DETAIL_SMOOTHNESS` for what one and two give.
 DETAIL_UPDATES = 2
 
 @dataclasses.dataclass(frozen=True)

@@ -32,7 +32,10 @@ from facefit._runtime import with_fitting_runtime
 from facefit.fitting.personalize import PersonalizationResult
 from facefit.models.native import save_native
 from facefit.output.folders import check_output_folder, unique_stems, write_mesh
-from facefit.output.personalization_report import write_personalization_report
+from facefit.output.personalization_report import (
+    scan_heatmaps,
+    write_personalization_report,
+)
 
 __all__ = ["report_dict", "write_personalization"]
 
@@ -107,6 +110,8 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
     """
     out_dir = check_output_folder(out_dir, marker="report.json")
     stems = unique_stems(result.fits)
+    # rendered in forked workers first: no process forks while the thread below runs
+    heatmaps = scan_heatmaps(result)
     with atomic_path(out_dir) as tmp:
         (tmp / "fits").mkdir(parents=True)
         # The two models are compressed on a second thread while this one renders the
@@ -124,7 +129,7 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
                            fit.to_scan_units(fit.personalized_vertices), result.model.faces)
             report = report_dict(result, stems)
             (tmp / "report.json").write_text(json.dumps(report, indent=1))
-            write_personalization_report(result, tmp, stems=stems)
+            write_personalization_report(result, tmp, stems=stems, heatmaps=heatmaps)
             models.result()  # its error, if any, fails the folder
     log.info("wrote %s", out_dir)
     return out_dir

@@ -19,6 +19,7 @@ import numpy as np
 from facefit.output.html import (
     HEATMAP_MAX_MM,
     VIEW_POINTS,
+    ReportImage,
     ReportSection,
     _points_to_fit,
     _pose_row,
@@ -27,7 +28,7 @@ from facefit.output.html import (
     write_html_report,
 )
 
-__all__ = ["attach_landmarks", "write_personalization_report"]
+__all__ = ["attach_landmarks", "scan_heatmaps", "write_personalization_report"]
 
 #: Expressions drawn in the weight charts: those that reach this weight somewhere.
 ACTIVE_WEIGHT = 0.02
@@ -188,8 +189,32 @@ def _personalization_viewer(result, vmax_mm: float) -> str:
                             div_id="view3d", vmax_mm=vmax_mm, label="scan")
 
 
+def scan_heatmaps(result, *, vmax_mm: float = HEATMAP_MAX_MM,
+                  jobs: int | None = None) -> list[list[ReportImage]]:
+    """Per scan, the error heat maps of its generic and its personalised fit.
+
+    Each scan's pictures are rendered in a forked worker process (``jobs``, default one
+    per core; the rasteriser holds the GIL): on two cores the four example scans' eight
+    pictures take about half the time.
+    """
+    from facefit._parallel import fork_map
+
+    def pictures(fit) -> list[ReportImage]:
+        return [
+            error_heatmap(fit.generic_vertices, result.identity_model.faces,
+                          fit.generic_errors, vmax_mm=vmax_mm,
+                          title=f"{fit.name}: generic (pass 1)"),
+            error_heatmap(fit.personalized_vertices, result.model.faces,
+                          fit.personalized_errors, vmax_mm=vmax_mm,
+                          title=f"{fit.name}: personalised (pass 2)"),
+        ]
+
+    return fork_map(pictures, result.fits, jobs=jobs)
+
+
 def write_personalization_report(result, folder: str | PathLike, *, stems: list[str],
-                                 vmax_mm: float = HEATMAP_MAX_MM) -> Path:
+                                 vmax_mm: float = HEATMAP_MAX_MM,
+                                 heatmaps: list[list[ReportImage]] | None = None) -> Path:
     """Write ``report.html`` (and ``plotly.min.js`` beside it) of a personalisation.
 
     Parameters
@@ -201,6 +226,8 @@ def write_personalization_report(result, folder: str | PathLike, *, stems: list[
         File stem per scan, as the fitted meshes were named.
     vmax_mm : float
         Top of the distance colour scale (mm).
+    heatmaps : list of list of ReportImage, optional
+        :func:`scan_heatmaps` of ``result`` at ``vmax_mm``, when already rendered.
 
     Returns
     -------
@@ -208,6 +235,9 @@ def write_personalization_report(result, folder: str | PathLike, *, stems: list[
         The ``report.html`` written.
     """
     from facefit.output.viewer import write_plotly_js
+
+    if heatmaps is None:
+        heatmaps = scan_heatmaps(result, vmax_mm=vmax_mm, jobs=1)
 
     folder = Path(folder)
     names = list(result.model.expression_names)
@@ -243,17 +273,10 @@ def write_personalization_report(result, folder: str | PathLike, *, stems: list[
                "+Y), pitch (+X) and roll (+Z) in degrees, then the translation (mm). "
                "Scans are read in their own units (column 'units') and converted to mm."
                + ("\n\nWarnings:\n" + "\n".join(warnings) if warnings else ""))))
-    for fit, stem in zip(result.fits, stems, strict=True):
+    for fit, stem, images in zip(result.fits, stems, heatmaps, strict=True):
         metrics = {f"{label} {direction.replace('_', ' ')}": values
                    for label in ("generic", "personalized")
                    for direction, values in fit.metrics[label].items()}
-        images = [
-            error_heatmap(fit.generic_vertices, result.identity_model.faces, fit.generic_errors,
-                          vmax_mm=vmax_mm, title=f"{fit.name}: generic (pass 1)"),
-            error_heatmap(fit.personalized_vertices, result.model.faces,
-                          fit.personalized_errors, vmax_mm=vmax_mm,
-                          title=f"{fit.name}: personalised (pass 2)"),
-        ]
         order = np.argsort(-np.abs(fit.expression))[:6]
         top = ", ".join(f"{names[j]} {fit.expression[j]:.2f}" for j in order
                         if abs(fit.expression[j]) > 1e-3)

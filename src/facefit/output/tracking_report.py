@@ -140,6 +140,11 @@ def _tracking_figures(result) -> list[str]:
                              mode="lines+markers", text=names,
                              hovertemplate="%{text}: %{y:.3f} mm")
                   for key in ("rms", "median", "p95")]
+    alone = [f.metrics.get("model_fit_to_scan", {}).get("rms", np.nan) for f in result.frames]
+    if np.isfinite(alone).any():   # the meshes carry their detail: what the weights form
+        fit_traces.append(go.Scatter(x=x, y=alone, name="rms, weights alone",
+                                     mode="lines+markers", line={"dash": "dot"}, text=names,
+                                     hovertemplate="%{text}: %{y:.3f} mm without detail"))
     fresh = [k for k, f in enumerate(result.frames) if f.metrics.get("reinitialised")]
     if fresh:
         fit_traces.append(go.Scatter(

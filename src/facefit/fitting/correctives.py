@@ -38,8 +38,12 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 #: ``λ`` of the ridge, in units of squared blendshape weight: a unit used at weight 0.3 in
-#: one scan takes less than half of that scan's residual (0.3 / (0.09 + λ)).
-CORRECTIVE_RIDGE = 0.1
+#: one scan takes three quarters of that scan's residual (0.09 / (0.09 + λ)), one used at
+#: 0.1 a quarter. ICT's bench people with landmarks, λ = 0.1 → 0.03: open-mouth RMS 0.54 /
+#: 0.62 / 0.61 → 0.47 / 0.56 / 0.55 mm (person011_0 / _1 / _2), the other scans 0.00–0.02 mm
+#: closer, held-out tracking within ±0.03 mm; the exact bench's fits unchanged (its people
+#: have the model's own expressions), its held-out weight error within 0.002.
+CORRECTIVE_RIDGE = 0.03
 
 #: Correspondence threshold (mm) of the residual fields. What an expression leaves
 #: unexplained can lie beyond the fit's final threshold (3 mm), which then never sees it:

@@ -98,8 +98,9 @@ def test_a_person_who_smiles_differently_gets_their_own_expression_shapes():
     # and unit 1 at 0.8 (with unit 3). The personalised model's shapes of those units come
     # closer to the person's, and a held-out expression of the person is tracked closer to
     # the truth. Two scans cannot tell which of their units a residual belongs to, so the
-    # gain is partial: measured, the shapes' RMS error 0.206 -> 0.186 and 0.201 -> 0.173 mm,
-    # the held-out vertex error 0.080 -> 0.067 mm.
+    # gain is partial: measured, the shapes' RMS error 0.206 -> 0.184 and 0.201 -> 0.171 mm,
+    # the held-out vertex error (tracked without per-frame detail, the shapes alone) 0.080
+    # -> 0.067 mm.
     model = face_model()
     rng = np.random.default_rng(3)
     theta = rng.normal(size=model.n_identity)
@@ -136,7 +137,7 @@ def test_a_person_who_smiles_differently_gets_their_own_expression_shapes():
     held_out, truth = scan(np.array([0.5, 0.4, 0.0, 0.0]), POSES[0])
     errors = []
     for result in (without, with_own):
-        fit = track(result.model, [held_out]).frames[0]
+        fit = track(result.model, [held_out], detail=False).frames[0]   # the shapes alone
         errors.append(np.median(np.linalg.norm(fit.pose.apply(fit.vertices[:n])
                                                - POSES[0].apply(truth), axis=1)))
     assert errors[1] < 0.9 * errors[0]

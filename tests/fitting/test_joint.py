@@ -219,3 +219,34 @@ def test_multilinear_block_steps_never_raise_the_energy(multilinear):
     assert np.all(np.diff(energies) <= 1e-6 * energies[0])
     assert energies[-1] < 1e-3 * energies[0]
     assert error() < 1e-2 * start
+
+
+def test_a_pinned_identity_gives_the_same_step_from_the_expression_columns(model):
+    """With every θ pinned (pass 2), the Hessian skips the identity columns of the plane
+    rows; the step equals that of the full Hessian with θ held by its bounds instead."""
+    fine = model.subdivided(1)
+    lift, _ = repeated_midpoint_subdivision(model.faces, model.n_vertices, 1)
+    jac = Jacobians(model.identity_jacobian(), model.expression_jacobian(), lift)
+    rng = np.random.default_rng(6)
+    identity = rng.normal(size=model.n_identity)
+    expressions = rng.uniform(0.1, 0.6, size=(2, model.n_expression))
+    targets = [fine.instance(identity, e + rng.normal(scale=0.1, size=e.shape))
+               for e in expressions]
+    scans = [scan_data(fine, jac, identity, e, t, np.random.default_rng(7))
+             for e, t in zip(expressions, targets, strict=True)]
+    poses = [Similarity.identity()] * 2
+    base = priors_of(model, sparsity=0.3)
+    n_id = model.n_identity
+    pinned = np.full(n_id + expressions.size, np.nan)
+    pinned[:n_id] = identity
+    fast = dataclasses.replace(base, bounds=dataclasses.replace(base.bounds, pinned=pinned))
+    held = dataclasses.replace(base, bounds=dataclasses.replace(
+        base.bounds, identity_lower=identity.copy(), identity_upper=identity.copy()))
+    a = joint_step(scans, fast, identity, expressions, poses)
+    b = joint_step(scans, held, identity, expressions, poses)
+    np.testing.assert_array_equal(a.identity, identity)
+    # float32 Grams on both sides, in a different grouping: ~1e-6 relative
+    np.testing.assert_allclose(a.expressions, b.expressions, atol=1e-5)
+    for m, n in zip(a.motions, b.motions, strict=True):
+        np.testing.assert_allclose(m.matrix, n.matrix, atol=1e-6)
+    assert np.abs(a.expressions - expressions).max() > 0.01   # the step did move ψ

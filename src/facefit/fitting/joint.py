@@ -109,10 +109,14 @@ class JointPriors:
     scale_bounds: tuple | None = None
 
 
-def _rows_along(jacobians: Jacobians, rows: np.ndarray, normals: np.ndarray) -> np.ndarray:
+def _rows_along(jacobians: Jacobians, rows: np.ndarray, normals: np.ndarray, *,
+                identity: bool = True) -> np.ndarray:
     """``nᵢᵀ [J_θ | J_ψ]ᵢ`` ``(M, n_id + n_ex)`` float32 at fitted-mesh vertices ``rows``
-    ``(M,)`` for (not necessarily unit) normals ``(M, 3)``."""
-    block = np.take(jacobians.fitted_coordinates, rows, axis=0)          # (M, 3, K)
+    ``(M,)`` for (not necessarily unit) normals ``(M, 3)``; ``nᵢᵀ J_ψ,ᵢ`` ``(M, n_ex)``
+    without the ``identity`` columns."""
+    coordinates = (jacobians.fitted_coordinates if identity
+                   else jacobians.fitted_expression_coordinates)
+    block = np.take(coordinates, rows, axis=0)                           # (M, 3, K)
     return np.matmul(normals.astype(np.float32)[:, None, :], block)[:, 0]
 
 
@@ -176,24 +180,39 @@ def _layout(n_id: int, n_ex: int, n_scans: int, q: int):
     return ex, pose, start + n_scans * q
 
 
+def _identity_pinned(priors: JointPriors, n_id: int) -> bool:
+    """Whether the step holds every identity coefficient at a given value."""
+    pinned = priors.bounds.pinned
+    return pinned is not None and bool(np.isfinite(pinned[:n_id]).all())
+
+
 def joint_hessian(scans: list[ScanData], priors: JointPriors) -> np.ndarray:
-    """The Gauss–Newton Hessian ``(P, P)`` in ``(θ, ψ_1..ψ_K, δ_1..δ_K)``, priors included."""
+    """The Gauss–Newton Hessian ``(P, P)`` in ``(θ, ψ_1..ψ_K, δ_1..δ_K)``, priors included.
+
+    When the priors pin the whole identity (personalisation's pass 2), the step cannot move
+    it, so its rows and columns are left at the prior alone (the coupling with the free
+    unknowns multiplies a zero step): the plane rows then carry the ``n_ex`` expression
+    columns instead of all ``n_id + n_ex`` (the subdivided model's 13k plane rows: 52 of
+    270 columns).
+    """
     jac0 = scans[0].jacobians
     n_id, n_ex, n_scans = jac0.n_identity, jac0.n_expression, len(scans)
     q = 7 if priors.with_scale else 6
     ex, pose, size = _layout(n_id, n_ex, n_scans, q)
     hessian = np.zeros((size, size))
+    with_identity = not _identity_pinned(priors, n_id)
     shared = all(s.jacobians is jac0 for s in scans)
     metrics = [s.jacobians.coarse(sp.diags(s.point_weights, format="csr")) for s in scans]
-    if shared:
+    if shared and with_identity:
         hessian[:n_id, :n_id] = jac0.gram(sum(metrics), 0, 0)
     for k, (s, metric) in enumerate(zip(scans, metrics, strict=True)):
         jac = s.jacobians
-        if not shared:
-            hessian[:n_id, :n_id] += jac.gram(metric, 0, 0)
-        cross = jac.gram(metric, 0, 1)
-        hessian[:n_id, ex[k]] += cross
-        hessian[ex[k], :n_id] += cross.T
+        if with_identity:
+            if not shared:
+                hessian[:n_id, :n_id] += jac.gram(metric, 0, 0)
+            cross = jac.gram(metric, 0, 1)
+            hessian[:n_id, ex[k]] += cross
+            hessian[ex[k], :n_id] += cross.T
         hessian[ex[k], ex[k]] += jac.gram(metric, 1, 1)
         # point targets' pose columns (point pairs are few: landmarks, cloud vertices)
         points = np.flatnonzero(s.point_weights > 0)
@@ -209,18 +228,25 @@ def joint_hessian(scans: list[ScanData], priors: JointPriors) -> np.ndarray:
         if len(rows):
             root = np.sqrt(s.plane_weights[rows])
             n = s.plane_normals[rows] * root[:, None]
-            coefficient_rows = _rows_along(jac, rows, n)         # (M, n_id + n_ex) float32
+            # (M, n_id + n_ex) float32, or (M, n_ex) with the identity pinned
+            coefficient_rows = _rows_along(jac, rows, n, identity=with_identity)
             pose_rows = _pose_rows(s.instance[rows], s.centre, n,
                                    with_scale=priors.with_scale)  # (M, q)
             block = _gram_of_rows(coefficient_rows)
-            hessian[:n_id, :n_id] += block[:n_id, :n_id]
-            hessian[:n_id, ex[k]] += block[:n_id, n_id:]
-            hessian[ex[k], :n_id] += block[n_id:, :n_id]
-            hessian[ex[k], ex[k]] += block[n_id:, n_id:]
-            coupling = coupling + (pose_rows.T @ coefficient_rows.astype(np.float64)).T
+            pulled = (pose_rows.T @ coefficient_rows.astype(np.float64)).T
+            if with_identity:
+                hessian[:n_id, :n_id] += block[:n_id, :n_id]
+                hessian[:n_id, ex[k]] += block[:n_id, n_id:]
+                hessian[ex[k], :n_id] += block[n_id:, :n_id]
+                hessian[ex[k], ex[k]] += block[n_id:, n_id:]
+                coupling = coupling + pulled
+            else:
+                hessian[ex[k], ex[k]] += block
+                coupling[n_id:] += pulled
             pp = pp + pose_rows.T @ pose_rows
-        hessian[:n_id, pose[k]] = coupling[:n_id]
-        hessian[pose[k], :n_id] = coupling[:n_id].T
+        if with_identity:
+            hessian[:n_id, pose[k]] = coupling[:n_id]
+            hessian[pose[k], :n_id] = coupling[:n_id].T
         hessian[ex[k], pose[k]] = coupling[n_id:]
         hessian[pose[k], ex[k]] = coupling[n_id:].T
         hessian[pose[k], pose[k]] = pp

@@ -128,6 +128,16 @@ class Jacobians:
         return np.asarray(self.lift @ coarse, dtype=np.float32).reshape(-1, 3, k)
 
     @functools.cached_property
+    def fitted_expression_coordinates(self) -> np.ndarray:
+        """float32 ``J_ψ`` ``(N, 3, n_ex)`` on the fitted mesh, laid out as
+        :attr:`fitted_coordinates` (for steps with the identity held fixed)."""
+        if self.lift is None:
+            return self.expression.astype(np.float32)
+        k = self.n_expression
+        coarse = self.expression.reshape(len(self.expression), 3 * k).astype(np.float32)
+        return np.asarray(self.lift @ coarse, dtype=np.float32).reshape(-1, 3, k)
+
+    @functools.cached_property
     def basis_gram(self) -> np.ndarray:
         """``BᵀB`` ``(n_id + n_ex, n_id + n_ex)`` of ``B = [J_θ | J_ψ]`` on the fitted mesh."""
         identity_metric = self.coarse(sp.identity(self.n_vertices, format="csr"))

@@ -215,3 +215,31 @@ def test_queries_in_morton_order_answer_each_query_as_alone():
     # the order follows space: consecutive queries are far closer than random pairs
     steps = np.linalg.norm(np.diff(q[order], axis=0), axis=1)
     assert np.median(steps) < 0.5 * np.median(np.linalg.norm(np.diff(q, axis=0), axis=1))
+
+
+def test_nearest_plane_query_approximates_the_surface_within_half_an_edge():
+    v, f = with_hole(*noisy_sphere(8))
+    rng = np.random.default_rng(9)
+    q = v[rng.integers(0, len(v), 400)] * 1.01 + rng.normal(0, 1.0, (400, 3))
+    cp = ClosestPoints(v, f)
+    surface, normal, border, distance = cp.nearest_plane_query(q)
+    exact_surface, _, _, exact = cp.surface_query(q)
+    used = np.unique(f)   # the hole's vertices are left in the mesh, unused
+    nearest = used[np.argmin(np.linalg.norm(q[:, None] - v[used][None], axis=2), axis=1)]
+    edge = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1).max()
+    # the distance is to the nearest vertex: never below the surface's, at most half an
+    # edge above it (edges up to 15 mm here; measured at most 2.7 mm above)
+    assert np.all(distance >= exact - 1e-9)
+    assert np.all(distance <= exact + 0.5 * edge)
+    # its point lies on that vertex's tangent plane, under the query along the normal
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", surface - v[nearest], normal), 0.0,
+                               atol=1e-9)
+    np.testing.assert_allclose(np.cross(q - surface, normal), 0.0, atol=1e-9)
+    # and it stays near the exact closest point (measured: 0.26 mm median)
+    assert np.median(np.linalg.norm(surface - exact_surface, axis=1)) < 1.0
+    np.testing.assert_array_equal(border, cp.boundary_vertices[nearest])
+    assert border.any() and not border.all()
+    moved = cp.moved(v * 1.1)   # a moved copy answers for its new positions
+    np.testing.assert_allclose(moved.nearest_plane_query(q * 1.1)[3], distance * 1.1,
+                               rtol=1e-9)

@@ -251,6 +251,12 @@ def align_automatically(
        (``n_fine`` points) and, when ``model_basis`` is given, by a joint Gauss-Newton fit of
        the rigid pose and the shape modes; the lowest robust error wins.
 
+    Both ICPs match each model point through its nearest scan vertex and that vertex's
+    tangent plane (:meth:`ClosestPoints.nearest_plane_query`, a KD-tree query) rather than
+    the exact closest surface point: the pose they give is a start that the exact fits
+    after the alignment refine, and exact queries far from the surface cost 10–100 times
+    as much. The scores that rank the hypotheses use exact distances.
+
     Model points are matched to the scan (not the reverse), so scan clutter (hair,
     shoulders, clothing) does not pull; matches on scan borders/holes and with incompatible
     normals are dropped and the worst ones trimmed, so holes, missing parts and expressions
@@ -349,7 +355,7 @@ def align_automatically(
             r = icp_similarity(
                 mv[coarse_ids], tree, init, source_normals=m_normals[coarse_ids],
                 weights=w[coarse_ids], iterations=12, trim=coarse_trim, max_angle_deg=90,
-                point_to_plane=True, with_scale=False, tolerance=1e-3,
+                point_to_plane=True, with_scale=False, tolerance=1e-3, approximate=True,
             )
         except FittingError:
             continue
@@ -364,7 +370,7 @@ def align_automatically(
         r = icp_similarity(
             mv[fine_ids], tree, coarse[k][1], source_normals=m_normals[fine_ids],
             weights=w[fine_ids], iterations=20, trim=fine_trim, max_angle_deg=60,
-            point_to_plane=True, scale_bounds=scale_bounds, tolerance=1e-4,
+            point_to_plane=True, scale_bounds=scale_bounds, tolerance=1e-4, approximate=True,
         )
         if basis is None:
             sc = score_of(r.transform, mv[fine_ids], w[fine_ids])

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from facefit.errors import InvalidInputError
 from facefit.geometry._arrays import as_faces, as_points
-from facefit.geometry.mesh import face_border_edges, face_normals
+from facefit.geometry.mesh import face_border_edges, face_normals, vertex_normals
 from facefit.geometry.pointcloud import CloudNeighbourhoods, estimate_point_normals
 
 __all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
@@ -208,6 +208,8 @@ class ClosestPoints:
         out = copy.copy(self)
         out.vertices = v
         out.__dict__.pop("kdtree", None)
+        for cached in ("_vertex_normals", "_surface_vertex_tree"):
+            out.__dict__.pop(cached, None)
         out._index_triangles()
         return out
 
@@ -277,6 +279,37 @@ class ClosestPoints:
             self._boundary_of(fidx, closest),
             np.sqrt(np.maximum(np.asarray(sqd, dtype=np.float64), 0.0)),
         )
+
+    def nearest_plane_query(
+        self, points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`surface_query`, cheaper, through each query's nearest vertex (KD-tree):
+        the query projected onto that vertex's tangent plane, its normal and border flag,
+        and the distance to it (above the surface's by at most about half an edge). For
+        steps an exact fit follows (the automatic alignment's ICP): libigl's exact queries
+        cost 10–100 µs each away from the surface, the KD-tree's about 1. A point cloud
+        answers :meth:`surface_query`, which is this already."""
+        if self.is_point_cloud:
+            return self.surface_query(points)
+        q = _as_queries(points)
+        tree, used = self._surface_vertex_tree
+        distance, ids = tree.query(q, workers=_workers(len(q)))
+        ids = ids if used is None else used[ids]
+        normal = self._vertex_normals[ids]
+        offset = np.einsum("ij,ij->i", q - self.vertices[ids], normal)
+        return q - offset[:, None] * normal, normal, self.boundary_vertices[ids], distance
+
+    @functools.cached_property
+    def _surface_vertex_tree(self) -> tuple[cKDTree, np.ndarray | None]:
+        """KD-tree over the vertices the triangles use, with their ids (None: all are)."""
+        used = self._surface_vertex_ids
+        full = len(used) == len(self.vertices)
+        return (self.kdtree, None) if full else (cKDTree(self.vertices[used]), used)
+
+    @functools.cached_property
+    def _vertex_normals(self) -> np.ndarray:
+        """Unit vertex normals ``(V, 3)`` of a mesh (for :meth:`nearest_plane_query`)."""
+        return vertex_normals(self.vertices, self.faces)
 
     def locate(self, points: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -58,6 +58,7 @@ def icp_similarity(
     scale_bounds: tuple[float, float] | None = None,
     max_distance: float | None = None,
     tolerance: float = 1e-5,
+    approximate: bool = False,
 ) -> IcpResult:
     """Robust ICP estimating a similarity (rotation, translation and scale).
 
@@ -99,6 +100,11 @@ def icp_similarity(
         Matches farther than this (target units) are rejected.
     tolerance : float
         Stop when the update moves the points by less than this fraction of their spread.
+    approximate : bool
+        Match through each point's nearest target vertex and its tangent plane
+        (:meth:`ClosestPoints.nearest_plane_query`) instead of the exact closest surface
+        point: for refinements that an exact fit follows. The reported ``rms`` is then of
+        the distances to those vertices.
 
     Returns
     -------
@@ -121,10 +127,11 @@ def icp_similarity(
     cos_max = np.cos(np.deg2rad(max_angle_deg))
     spread = float(np.sqrt(np.mean(np.sum((src - src.mean(0)) ** 2, axis=1)))) or 1.0
     transform = init
+    query = target.nearest_plane_query if approximate else target.surface_query
     rms, inlier_fraction, it = np.inf, 0.0, 0
     for it in range(1, iterations + 1):  # noqa: B007 - `it` is reported
         y = transform.apply(src)
-        surface, normal, on_boundary, distance = target.surface_query(y)
+        surface, normal, on_boundary, distance = query(y)
         valid = np.ones(len(y), dtype=bool)
         if reject_boundary:
             valid &= ~on_boundary

@@ -9,7 +9,8 @@ default model (with their landmarks unless ``--no-landmarks``), then each held-o
 (``test0``, ``test1``) is tracked as a one-frame sequence with ``result.model``
 (personalised) and ``result.identity_model`` (pass-1 identity, no ``U*``), with and without
 the test scan's landmarks. Error: distance from each ``<scan>.gt_narrow.npy`` point to the
-tracked surface (scan frame, mm). Acceptance: the personalised RMS is at least 30% lower
+tracked surface (scan frame, mm), the mesh as ``track`` writes it by default (with the
+frame's detail, :mod:`facefit.fitting.frame_detail`). Acceptance: the personalised RMS is at least 30% lower
 than the identity RMS on every test scan.
 
 (b) SPEED, with the first person's personalised model, on this machine:
@@ -33,7 +34,9 @@ than the identity RMS on every test scan.
   before normals and rims were computed per point where the face lands, and before the
   next frame was prepared in a second thread).
 
-Targets (issue 15): 30 frames/s warm on 20k-point clouds with normals, 20 without.
+Targets (issue 15): 30 frames/s warm on 20k-point clouds with normals, 20 without. Clouds
+are tracked without per-frame detail, as ``track`` does by default (with ``detail=True``
+they run at about half the rate: 14 frames/s against 29 on the PLY files, 2026-12-23).
 
 Baseline, same run: the same cloud frames each tracked on their own (a fresh automatic
 alignment per frame, i.e. re-initialising every frame); the ratio is warm fps / baseline fps.

@@ -20,10 +20,11 @@ the data vertices) and one solve per update.
 
 Measured through ``facefit track`` (ICT person011_0, the model personalised with
 landmarks, its two held-out scans): RMS at the noise-free truth 0.732 / 0.641 mm without
-detail, 0.385 / 0.314 with it; the identity-only model 1.11 / 0.97 → 0.71 / 0.55. The exact
+detail, 0.37 / 0.31 with it; the identity-only model 1.11 / 0.97 → 0.74 / 0.61. The exact
 bench's held-out scans (dperson021_0): vertex error against the truth 0.355 / 0.336 mm
 median without, 0.358 / 0.337 with (the detail moves vertices along the normals only).
-Cost: about 25 ms a frame on the 17k-vertex personalised model.
+Cost on the 17k-vertex personalised model: 30–65 ms a frame (a 20k-point cloud, a 90k-vertex
+scan). Every face vertex as data (12.9k) gives 0.339 / 0.288 mm on those scans, at 100–150 ms.
 """
 
 from __future__ import annotations

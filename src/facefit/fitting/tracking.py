@@ -125,7 +125,7 @@ class TrackOptions(KeywordOptions):
         fit alone; off, the mesh is that fit (what a rig driven by the weights shows).
         ``None`` (default): for frames that are triangle meshes (scans), not for point
         clouds, which are tracked at video rate (20k-point clouds: 29 frames/s without,
-        14 with, as the detail costs about 30 ms a frame).
+        14 with, as the detail costs 30–65 ms a frame).
     """
 
     iterations: int = 4

@@ -43,8 +43,9 @@ from facefit.geometry.transforms import Similarity
 __all__ = ["DETAIL_SMOOTHNESS", "FrameDetail"]
 
 #: ``ω`` of ``ω ‖L s‖²`` against a data weight of 1 per data vertex (``L`` the
-#: row-normalised cotangent Laplacian). Measured on ICT person011_0's held-out scans with
-#: the tracking fit's 4,000 data vertices: two updates at ω = 1 give 0.385 / 0.314 mm RMS
+#: row-normalised cotangent Laplacian). Measured on ICT person011_0's held-out scans (the
+#: model personalised with the correctives' earlier ridge, 0.1) with the tracking fit's
+#: 4,000 data vertices: two updates at ω = 1 give 0.385 / 0.314 mm RMS
 #: (one update at ω = 2: 0.421 / 0.332; an extra solve per update that frees the
 #: unmatched vertices: 0.377 / 0.312, not worth its 4 ms).
 DETAIL_SMOOTHNESS = 1.0
@@ -115,17 +116,19 @@ class FrameDetail:
         x = np.asarray(vertices, dtype=np.float64)
         normals = vertex_normals(x, self.faces)
         ids = self.data_vertices
+        data, data_normals = x[ids], normals[ids]
+        every = np.ones(len(ids), dtype=bool)
         total = np.zeros(len(x))
         rhs = np.zeros(len(x))
         for _ in range(iterations):
-            moved = x[ids] + total[ids, None] * normals[ids]
+            moved = data + total[ids, None] * data_normals
             pairs = find_correspondences(
-                moved, normals[ids], pose, index, candidates=np.ones(len(ids), dtype=bool),
+                moved, data_normals, pose, index, candidates=every,
                 max_distance=self.max_distance, max_angle_deg=self.max_angle_deg,
                 unsigned_normals=index.is_point_cloud)
             # each accepted vertex's signed distance along its normal from its model
             # position to its target: the field is solved whole, smooth as a whole
-            along = np.einsum("ij,ij->i", normals[ids], pairs.targets - moved) + total[ids]
+            along = np.einsum("ij,ij->i", data_normals, pairs.targets - moved) + total[ids]
             # a vertex without a pair keeps its last offset (0 at first): a hole or a
             # border is followed smoothly instead of pulled back to the model
             rhs[ids] = np.where(pairs.weights > 0, along, total[ids])

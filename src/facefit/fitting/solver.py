@@ -121,20 +121,21 @@ class Jacobians:
         """float32 ``[J_θ | J_ψ]`` ``(N, 3, n_id + n_ex)`` on the fitted mesh (lifted), for
         per-vertex rows such as point-to-plane residuals (a vertex's three coordinate rows
         side by side, so gathering rows reads one block per vertex)."""
-        if self.lift is None:
-            return self.basis.astype(np.float32)
-        k = self.basis.shape[2]
-        coarse = self.basis.reshape(len(self.basis), 3 * k).astype(np.float32)
-        return np.asarray(self.lift @ coarse, dtype=np.float32).reshape(-1, 3, k)
+        return self._fitted_float32(self.basis)
 
     @functools.cached_property
     def fitted_expression_coordinates(self) -> np.ndarray:
         """float32 ``J_ψ`` ``(N, 3, n_ex)`` on the fitted mesh, laid out as
         :attr:`fitted_coordinates` (for steps with the identity held fixed)."""
+        return self._fitted_float32(self.expression)
+
+    def _fitted_float32(self, block: np.ndarray) -> np.ndarray:
+        """A Jacobian block ``(n, 3, k)`` of the Jacobians' mesh as float32 ``(N, 3, k)``
+        on the fitted mesh (lifted)."""
         if self.lift is None:
-            return self.expression.astype(np.float32)
-        k = self.n_expression
-        coarse = self.expression.reshape(len(self.expression), 3 * k).astype(np.float32)
+            return block.astype(np.float32)
+        k = block.shape[2]
+        coarse = block.reshape(len(block), 3 * k).astype(np.float32)
         return np.asarray(self.lift @ coarse, dtype=np.float32).reshape(-1, 3, k)
 
     @functools.cached_property

@@ -286,8 +286,9 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
             warnings.extend(fit.warnings)
             frame_detail = None
             if _wants_detail(opts.detail, frame.scan):
-                detail = detail or FrameDetail(model.mean, model.faces, fitter.subset,
-                                               max_angle_deg=opts.max_angle_deg)
+                if detail is None:
+                    detail = FrameDetail(model.mean, model.faces, fitter.subset,
+                                         max_angle_deg=opts.max_angle_deg)
                 frame_detail = detail
             if k + 1 < len(sources) and not ahead.done():
                 finished.append(_measure_frame(fit, frame.index, fitter, frame_detail))

@@ -194,8 +194,8 @@ def scan_heatmaps(result, *, vmax_mm: float = HEATMAP_MAX_MM,
     """Per scan, the error heat maps of its generic and its personalised fit.
 
     Each scan's pictures are rendered in a forked worker process (``jobs``, default one
-    per core; the rasteriser holds the GIL): on two cores the four example scans' eight
-    pictures take about half the time.
+    per core; the rasteriser holds the GIL): ICT person011_0's eight pictures took 1.6–1.7
+    s on two cores against 1.9–2.5 s in one process (a busy machine).
     """
     from facefit._parallel import fork_map
 

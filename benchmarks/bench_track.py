@@ -10,8 +10,8 @@ default model (with their landmarks unless ``--no-landmarks``), then each held-o
 (personalised) and ``result.identity_model`` (pass-1 identity, no ``U*``), with and without
 the test scan's landmarks. Error: distance from each ``<scan>.gt_narrow.npy`` point to the
 tracked surface (scan frame, mm), the mesh as ``track`` writes it by default (with the
-frame's detail, :mod:`facefit.fitting.frame_detail`). Acceptance: the personalised RMS is at least 30% lower
-than the identity RMS on every test scan.
+frame's detail, :mod:`facefit.fitting.frame_detail`). Acceptance: the personalised RMS is at
+least 30% lower than the identity RMS on every test scan.
 
 (b) SPEED, with the first person's personalised model, on this machine:
 

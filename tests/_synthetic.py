@@ -13,6 +13,9 @@ Two shapes, each built in one place:
 - :func:`sphere_model`: a 90 mm sphere "head" with random identity modes and one smooth
   bump per expression, cheap for any number of expressions (the animation and
   fault-injection tests, whose models need a rig's names rather than a face to align).
+
+:func:`clutter` and :func:`stray_points` add what a scanner also sees: a table and a box
+beside the head, points scattered around it.
 """
 
 from __future__ import annotations
@@ -179,3 +182,31 @@ def sphere_model(names: Sequence[str] = ICT_NAMES, *, seed: int = 0,
                    metadata={"name": f"sphere{seed}" if name is None else name})
     options.update(model_options)
     return LinearFaceModel(v, sphere.faces, identity_basis, expression_basis, **options)
+
+
+def clutter(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A 250 mm floor grid 40 mm below ``points`` ``(P, 3)`` (scan frame, +Y up, mm) and a
+    60 × 120 × 60 mm box beside them: ``(vertices (V, 3), faces (F, 3))``, separate pieces
+    to append to a scan."""
+    g = np.linspace(-125.0, 125.0, 40)
+    x, z = np.meshgrid(g, g)
+    centre = points.mean(axis=0)
+    floor = np.c_[x.ravel() + centre[0], np.full(x.size, points[:, 1].min() - 40.0),
+                  z.ravel() + centre[2]]
+    ids = np.arange(x.size).reshape(x.shape)
+    a, b = ids[:-1, :-1].ravel(), ids[1:, :-1].ravel()
+    c, d = ids[:-1, 1:].ravel(), ids[1:, 1:].ravel()
+    box = trimesh.creation.box(extents=[60.0, 120.0, 60.0])
+    box_vertices = np.asarray(box.vertices) + centre + [150.0, 0.0, -30.0] \
+        + rng.uniform(-5.0, 5.0, 3)
+    return (np.r_[floor, box_vertices],
+            np.r_[np.c_[a, b, c], np.c_[b, d, c], np.asarray(box.faces) + len(floor)])
+
+
+def stray_points(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.05
+                 ) -> np.ndarray:
+    """``fraction`` × P points ``(S, 3)`` drawn uniformly in the bounding box of ``points``
+    ``(P, 3)`` grown by 30 % on each side (a cloud's outliers)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return rng.uniform(lo - 0.3 * (hi - lo), hi + 0.3 * (hi - lo),
+                       (int(fraction * len(points)), 3))

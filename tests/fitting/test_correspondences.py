@@ -12,6 +12,7 @@ from facefit.fitting.correspondences import (
     fold_point_pairs,
 )
 from facefit.geometry.closest import ClosestPoints, paper_distance
+from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity
 
 # Model frame → scan frame: scale 2.5 (e.g. a model in cm-sized units against a mm scan).
@@ -234,6 +235,27 @@ def test_coverage_asks_no_sample_beyond_the_box_and_keeps_every_pull():
     assert cover.n_accepted == int(ok.sum())
     expected = np.bincount(f[face[ok]].ravel(), (0.7 * bary[ok]).ravel(), minlength=len(v))
     np.testing.assert_allclose(cover.weights, expected, rtol=1e-12)
+
+
+def test_coverage_samples_weigh_the_sampled_area_alone():
+    """A sample stands for the area of the scan inside the box over the number of samples,
+    however large the rest of the scan is (a table beside the face must not make each face
+    sample weigh more), for a mesh and for the same points as a cloud."""
+    v, f = coverage_grid(61, 60.0)               # 1 mm grid, 3600 mm²
+    far_v, far_f = coverage_grid(6, 250.0)       # a coarse 250 mm "table", well away
+    mesh = Scan.from_arrays(np.r_[v, far_v + [0.0, 0.0, -80.0]], np.r_[f, far_f + len(v)],
+                            units="mm")
+    box = (np.array([-1.0, -1.0, -1.0]), np.array([61.0, 61.0, 1.0]))
+    pose = Similarity(1.0, np.eye(3), np.zeros(3))
+    samples = CoverageSamples.from_scan(mesh, pose, box)
+    interior = ~mesh.boundary_vertices[: len(v)]
+    assert len(samples.points) == int(interior.sum())
+    # interior vertices' thirds of their triangles: 1 mm² each on a regular 1 mm grid
+    assert samples.area == pytest.approx(1.0, rel=1e-9)
+    strays = np.random.default_rng(0).uniform(-100, 100, (20, 3)) + [0, 0, 100]
+    cloud = Scan.from_arrays(np.r_[v, strays], units="mm")
+    inside = CoverageSamples.from_scan(cloud, pose, box)
+    assert inside.area == pytest.approx(1.0, rel=1e-9)   # the median spacing, 1 mm
 
 
 def test_folded_pairs_have_the_gradient_and_bound_of_the_pairs():

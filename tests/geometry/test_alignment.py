@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from _geometry_helpers import bumpy_half_head
+from _synthetic import clutter
 from scipy.spatial.transform import Rotation
 
 from facefit.geometry.alignment import align_automatically, align_from_landmarks
@@ -53,6 +54,25 @@ def test_align_automatically_any_orientation():
         # Same surface, unknown pose: recovered to well under a millimetre.
         assert np.median(err) < 0.3, (k, np.median(err))
         assert res.hypotheses_tried > 100
+
+
+def test_align_automatically_finds_the_face_beside_clutter():
+    # A floor under the head and a box beside it (separate pieces, as a scanner's table and
+    # props): the scene's front-most points are then not the face's, and the search has to
+    # look for it piece by piece.
+    v, f = bumpy_half_head(4)
+    rng = np.random.default_rng(8)
+    for k in range(3):
+        pose = Similarity(1.0, Rotation.random(random_state=20 + k).as_matrix(),
+                          rng.uniform(-300, 300, 3))
+        head = pose.apply(v)
+        junk_v, junk_f = clutter(head, rng)
+        scan = Scan.from_arrays(np.r_[head, junk_v], np.r_[f, junk_f + len(head)])
+        res = align_automatically(scan, v, f)
+        err = np.linalg.norm(res.transform.apply(head) - v, axis=1)
+        # as on the clean surface (searched as one piece, the second pose lands the head
+        # on the floor: 158 mm)
+        assert np.median(err) < 0.3, (k, np.median(err))
 
 
 def _truth_scan_to_model(scan: Scan, meta: dict) -> Similarity:

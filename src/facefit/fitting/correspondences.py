@@ -228,19 +228,22 @@ class CoverageSamples:
         candidates = np.flatnonzero(inside)
         rng = np.random.default_rng(seed)
         ids = rng.choice(candidates, size=min(max_samples, len(candidates)), replace=False)
-        # the sampled vertices stand for the whole qualifying area
-        area = _scan_area(scan) * len(candidates) / scan.n_vertices
+        # the sampled vertices stand for the whole qualifying area (that area alone: a
+        # table or a box beside the face, or a cloud's stray points, must not weigh in)
+        area = float(_vertex_areas(scan)[candidates].sum())
         return cls(scan.vertices[ids], scan.normals[ids], area / max(len(ids), 1))
 
 
-def _scan_area(scan) -> float:
-    """Surface area (mm²) of a mesh; for a cloud, points times squared mean spacing."""
+def _vertex_areas(scan) -> np.ndarray:
+    """Surface area (mm²) each scan vertex stands for, ``(V,)``: a third of its triangles'
+    for a mesh; for a cloud, the squared median distance between neighbouring points."""
     if not scan.is_point_cloud:
-        return float(triangle_areas(scan.vertices, scan.faces).sum())
+        third = np.repeat(triangle_areas(scan.vertices, scan.faces) / 3.0, 3)
+        return np.bincount(scan.faces.ravel(), weights=third, minlength=scan.n_vertices)
     from scipy.spatial import cKDTree
 
     spacing, _ = cKDTree(scan.vertices).query(scan.vertices, k=2)
-    return float(scan.n_vertices * np.mean(spacing[:, 1]) ** 2)
+    return np.full(scan.n_vertices, float(np.median(spacing[:, 1])) ** 2)
 
 
 def mean_vertex_area(vertices: np.ndarray, faces: np.ndarray) -> float:

@@ -20,6 +20,7 @@ __all__ = [
     "cloud_boundary_mask",
     "estimate_point_normals",
     "principal_axes",
+    "separated_pieces",
 ]
 
 
@@ -238,3 +239,50 @@ def principal_axes(points: np.ndarray, weights: np.ndarray | None = None) -> np.
     if np.linalg.det(axes) < 0:
         axes[:, 2] *= -1
     return axes
+
+
+def separated_pieces(points: np.ndarray, *, gap_factor: float = 3.0,
+                     min_fraction: float = 0.05, min_extent_mm: float = 60.0,
+                     max_pieces: int = 3) -> list[np.ndarray]:
+    """The pieces of a point set that lie apart from one another, largest first.
+
+    Points are connected when closer than ``gap_factor`` times the median distance from a
+    point to its nearest neighbour; a piece is a connected set. Only pieces that could hold
+    a face are returned: at least ``min_fraction`` of the points and ``min_extent_mm``
+    across. Stray points (a cloud's outliers) and small objects are left out, so a caller
+    can look for the face in each piece rather than in the whole scene.
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        A thinned scan (mm): a few thousand points are enough.
+    gap_factor, min_fraction, min_extent_mm, max_pieces : float, float, float, int
+        See above; at most ``max_pieces`` are returned.
+
+    Returns
+    -------
+    list of (P_i,) int64
+        Indices into ``points`` of each piece, largest first; empty when no piece qualifies.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 2:
+        return []
+    tree = cKDTree(p)
+    nearest, _ = tree.query(p, k=2)
+    radius = gap_factor * float(np.median(nearest[:, 1]))
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(p), len(p)))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    pieces = []
+    for label in np.argsort(-sizes, kind="stable")[:max_pieces]:
+        if sizes[label] < min_fraction * len(p):
+            break
+        ids = np.flatnonzero(labels == label)
+        if float(np.ptp(p[ids], axis=0).max()) >= min_extent_mm:
+            pieces.append(ids)
+    return pieces

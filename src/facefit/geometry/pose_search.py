@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.icp import IcpResult
-from facefit.geometry.pointcloud import principal_axes
+from facefit.geometry.pointcloud import principal_axes, separated_pieces
 from facefit.geometry.scan import Scan
 from facefit.geometry.transforms import Similarity, increment_plane_rows, similarity_increment
 
@@ -190,6 +190,12 @@ class DistanceField:
         return np.where(inside, d, far)
 
 
+#: The whole scan is also searched piece by piece when more than this fraction of its
+#: points lies outside its face-sized pieces (bench scans thinned to 4,000 points: under 1 %
+#: stray; with 5 % uniform outliers, or a table and a box beside the face: 4–5 %).
+STRAY_FRACTION = 0.02
+
+
 def search_hypotheses(
     m_pts: np.ndarray,
     m_normals: np.ndarray,
@@ -254,11 +260,6 @@ def search_hypotheses(
     depth = m_front - float(np.percentile(hm, 0.5))
     fwd = rots @ m_dir  # (R, 3) forward direction of each hypothesis in the scan frame
     few = s_pts[:: max(1, len(s_pts) // 4000)]
-    hs = fwd @ few.T  # (R, S)
-    top = np.percentile(hs, 99.5, axis=1)
-    slab = (hs >= (top - depth)[:, None]).astype(np.float64)
-    centre = (slab @ few) / slab.sum(1, keepdims=True)
-    centre += ((top - m_front) - np.einsum("ri,ri->r", centre, fwd))[:, None] * fwd
     # Translation offsets: a grid across and along the forward direction of each rotation.
     lateral = np.arange(-2, 3) * step_mm
     depthwise = np.arange(-1, 2) * step_mm * 0.5
@@ -272,26 +273,52 @@ def search_hypotheses(
     frames = np.stack([e1, e2, fwd], axis=1)  # (R, 3, 3) rows
     offsets = np.einsum("tk,rki->rti", offsets_local, frames)  # (R, T, 3)
     rotated = np.einsum("rij,pj->rpi", rots, m_pts - m_centre).astype(np.float32)
-    scores = np.empty((len(rots), len(offsets_local)))
-    for lo in range(0, len(rots), 64):  # chunks bound memory to ~64·T·P points
-        hi = min(lo + 64, len(rots))
-        shift = (centre[lo:hi, None] + offsets[lo:hi]).astype(np.float32)
-        pts = rotated[lo:hi, None] + shift[:, :, None]
-        d = np.minimum(field.lookup(pts, truncation_mm), truncation_mm)
-        scores[lo:hi] = np.mean(d.astype(np.float64) ** 2, axis=2)
-    best_t = np.argmin(scores, axis=1)
-    best = scores[np.arange(len(rots)), best_t]
-    order = np.argsort(best)
+    # The front-most slab is looked for in the whole scan and, where the scan falls apart
+    # into pieces (a face beside a table or a box, a cloud's stray points), in each piece
+    # that could hold a face: the scene's front-most points need not be the face's.
+    pieces = separated_pieces(few)
+    scattered = sum(len(ids) for ids in pieces) < (1.0 - STRAY_FRACTION) * len(few)
+    groups = [few] + ([few[ids] for ids in pieces] if len(pieces) > 1 or scattered else [])
+    best_scores, positions = [], []
+    for group in groups:
+        centre = _slab_centres(group, fwd, m_front, depth)
+        scores = np.empty((len(rots), len(offsets_local)))
+        for lo in range(0, len(rots), 64):  # chunks bound memory to ~64·T·P points
+            hi = min(lo + 64, len(rots))
+            shift = (centre[lo:hi, None] + offsets[lo:hi]).astype(np.float32)
+            pts = rotated[lo:hi, None] + shift[:, :, None]
+            d = np.minimum(field.lookup(pts, truncation_mm), truncation_mm)
+            scores[lo:hi] = np.mean(d.astype(np.float64) ** 2, axis=2)
+        best_t = np.argmin(scores, axis=1)
+        best_scores.append(scores[np.arange(len(rots)), best_t])
+        positions.append(centre + offsets[np.arange(len(rots)), best_t])
+    best = np.concatenate(best_scores)     # (G·R,): group-major
+    position = np.concatenate(positions)   # (G·R, 3)
     chosen: list[Similarity] = []
-    chosen_rots: list[np.ndarray] = []
-    for r in order:
-        rot = rots[r]
-        # Skip near-duplicates (within ~20°) so the kept hypotheses are diverse.
-        if any(np.trace(rot.T @ c) > 1 + 2 * np.cos(np.deg2rad(20)) for c in chosen_rots):
+    chosen_at: list[tuple[np.ndarray, np.ndarray, int]] = []
+    for flat in np.argsort(best, kind="stable"):
+        group, rot, pos = flat // len(rots), rots[flat % len(rots)], position[flat]
+        # Skip near-duplicates (within ~20°, in the same piece or at nearly the same
+        # place) so the kept hypotheses are diverse.
+        if any(np.trace(rot.T @ c) > 1 + 2 * np.cos(np.deg2rad(20))
+               and (g == group or np.linalg.norm(pos - q) < 2 * step_mm)
+               for c, q, g in chosen_at):
             continue
-        pos = centre[r] + offsets[r, best_t[r]]
         chosen.append(Similarity(1.0, rot, pos - rot @ m_centre))
-        chosen_rots.append(rot)
+        chosen_at.append((rot, pos, group))
         if len(chosen) == keep:
             break
-    return chosen, int(scores.size)
+    return chosen, int(best.size * len(offsets_local))
+
+
+def _slab_centres(points: np.ndarray, fwd: np.ndarray, m_front: float, depth: float
+                  ) -> np.ndarray:
+    """Per forward direction ``fwd`` ``(R, 3)``, where the model region's centre goes
+    ``(R, 3)``: across it, at the centroid of the ``points`` ``(S, 3)`` in the front-most
+    slab as deep as the region; along it, so that the region's front (``m_front`` ahead of
+    its centre) meets the points' front (a robust percentile)."""
+    hs = fwd @ points.T  # (R, S)
+    top = np.percentile(hs, 99.5, axis=1)
+    slab = (hs >= (top - depth)[:, None]).astype(np.float64)
+    centre = (slab @ points) / slab.sum(1, keepdims=True)
+    return centre + ((top - m_front) - np.einsum("ri,ri->r", centre, fwd))[:, None] * fwd

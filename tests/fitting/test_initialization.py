@@ -1,0 +1,49 @@
+"""Initial poses without landmarks: the automatic alignment judged by a fit."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+import pytest
+from _synthetic import clutter, stray_points
+from scipy.spatial.transform import Rotation
+
+from facefit.fitting.frame_fit import FrameSettings
+from facefit.fitting.initialization import judged_automatic_pose
+from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.scan import Scan, load_scan
+from facefit.geometry.transforms import Similarity, umeyama
+from facefit.models import load_model
+
+
+@pytest.mark.parametrize(("scene", "turn_deg"), [("table and box", (22.0, -23.0, -37.0)),
+                                                 ("stray points", (60.0, 35.0, 0.0))])
+def test_a_turned_scan_in_a_cluttered_scene_is_found(shared_data, scene, turn_deg):
+    # dperson021_0's open-mouth scan turned by 52° or 68°, beside a table and a box (a
+    # mesh), or as a cloud with 5 % of its points scattered around it. Before the search
+    # looked for the face piece by piece, the cloud's pose put the mean face 97 mm from the
+    # person's (44 mm turned by 52°); right, it is 3.0–3.8 mm away (the person is not the
+    # mean). The whole search's table case: tests/geometry/test_alignment.py.
+    person = shared_data / "bench_default" / "dperson021_0"
+    model = load_model("default")
+    mesh = load_scan(person / "open.ply")
+    truth = np.load(person / "open.truth.npz")
+    turn = Rotation.from_euler("yxz", turn_deg, degrees=True).as_matrix()
+    centre = mesh.vertices.mean(axis=0)
+    turned = Similarity(1.0, turn, centre - turn @ centre)
+    head, true_vertices = turned.apply(mesh.vertices), turned.apply(truth["vertices"])
+    rng = np.random.default_rng(0)
+    if scene == "table and box":
+        junk_vertices, junk_faces = clutter(head, rng)
+        scan = Scan.from_arrays(np.r_[head, junk_vertices],
+                                np.r_[mesh.faces, junk_faces + len(head)], units="mm")
+    else:
+        scan = Scan.from_arrays(np.r_[head, stray_points(head, rng)], units="mm")
+    item = types.SimpleNamespace(scan=scan, index=ClosestPoints.from_scan(scan), name=scene)
+    pose = judged_automatic_pose(model, item, FrameSettings())
+    face = truth["face"]
+    true_pose = umeyama(model.mean[face], true_vertices[face], with_scale=False)
+    error = np.linalg.norm(pose.apply(model.mean[face]) - true_pose.apply(model.mean[face]),
+                           axis=1)
+    assert np.median(error) < 8.0, np.median(error)

@@ -16,7 +16,10 @@ Cases (combine them by name, e.g. ``posejunk``):
 - ``junk``: a 250 × 250 mm floor plane 40 mm below the chin and a 60 × 120 × 60 mm box
   beside the head, as separate pieces of the mesh;
 - ``cloud``: the scan's bare vertices as an ``.xyz`` point cloud;
-- ``outliers``: 5 % more points drawn uniformly in the scan's box grown by 30 % (clouds).
+- ``outliers``: 5 % more points drawn uniformly in the scan's box grown by 30 % (clouds);
+- ``front``, ``side``: only the triangles facing one camera (ahead, or 50° to the
+  subject's left; a one-view scan);
+- ``noise``: 0.4 mm of Gaussian noise along the normals (the bench has 0.12).
 """
 
 from __future__ import annotations
@@ -63,6 +66,18 @@ def make_case(case: str, person: Path, names: list[str], folder: Path, rng):
         truth = np.load(person / f"{name}.truth.npz")
         tv = truth["vertices"].astype(float)
         scale = 1.0 if np.ptp(v, axis=0).max() > 10 else 1e-3   # file units: mm or m
+        if "side" in case or "front" in case:   # what one camera sees (ahead, or 50° left)
+            angle = np.radians(50.0 if "side" in case else 0.0)
+            look = np.array(json.loads((person / f"{name}.json").read_text())["rotation"]) \
+                @ [np.sin(angle), 0.0, np.cos(angle)]
+            f = f[trimesh.Trimesh(v, f, process=False).face_normals @ look > 0.3]
+            used = np.unique(f)
+            remap = np.full(len(v), -1)
+            remap[used] = np.arange(len(used))
+            v, f = v[used], remap[f]
+        if "noise" in case:  # 0.4 mm along the normals, 3x the bench's
+            normals = trimesh.Trimesh(v, f, process=False).vertex_normals
+            v = v + normals * rng.normal(0.0, 0.4 * scale, (len(v), 1))
         c = v.mean(axis=0)
         rotation = np.eye(3)
         if "pose" in case:

@@ -243,7 +243,7 @@ def test_coverage_samples_weigh_the_sampled_area_alone():
     sample weigh more), for a mesh and for the same points as a cloud."""
     v, f = coverage_grid(61, 60.0)               # 1 mm grid, 3600 mm²
     far_v, far_f = coverage_grid(6, 250.0)       # a coarse 250 mm "table", well away
-    mesh = Scan.from_arrays(np.r_[v, far_v + [0.0, 0.0, -80.0]], np.r_[f, far_f + len(v)],
+    mesh = Scan.from_arrays(np.r_[v, far_v + np.array([0.0, 0.0, -80.0])], np.r_[f, far_f + len(v)],
                             units="mm")
     box = (np.array([-1.0, -1.0, -1.0]), np.array([61.0, 61.0, 1.0]))
     pose = Similarity(1.0, np.eye(3), np.zeros(3))
@@ -252,7 +252,7 @@ def test_coverage_samples_weigh_the_sampled_area_alone():
     assert len(samples.points) == int(interior.sum())
     # interior vertices' thirds of their triangles: 1 mm² each on a regular 1 mm grid
     assert samples.area == pytest.approx(1.0, rel=1e-9)
-    strays = np.random.default_rng(0).uniform(-100, 100, (20, 3)) + [0, 0, 100]
+    strays = np.random.default_rng(0).uniform(-100, 100, (20, 3)) + np.array([0, 0, 100])
     cloud = Scan.from_arrays(np.r_[v, strays], units="mm")
     inside = CoverageSamples.from_scan(cloud, pose, box)
     assert inside.area == pytest.approx(1.0, rel=1e-9)   # the median spacing, 1 mm

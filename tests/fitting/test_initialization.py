@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import types
 
 import numpy as np
@@ -12,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from facefit.fitting.frame_fit import FrameSettings
 from facefit.fitting.initialization import judged_automatic_pose
 from facefit.geometry.closest import ClosestPoints
+from facefit.geometry.mesh import face_normals
 from facefit.geometry.scan import Scan, load_scan
 from facefit.geometry.transforms import Similarity, umeyama
 from facefit.models import load_model
@@ -44,6 +46,28 @@ def test_a_turned_scan_in_a_cluttered_scene_is_found(shared_data, scene, turn_de
     pose = judged_automatic_pose(model, item, FrameSettings())
     face = truth["face"]
     true_pose = umeyama(model.mean[face], true_vertices[face], with_scale=False)
+    error = np.linalg.norm(pose.apply(model.mean[face]) - true_pose.apply(model.mean[face]),
+                           axis=1)
+    assert np.median(error) < 8.0, np.median(error)
+
+
+def test_a_scan_seen_by_one_camera_is_searched_again_with_the_face_alone(shared_data, caplog):
+    # dperson021_0's open-mouth scan as one camera ahead of the face sees it (no ears, no
+    # scalp, no sides): the whole head's search put the mean face 52 mm from the person's
+    # with a doubtful score (4.6); the face alone finds it (3.2 mm, score 1.5).
+    person = shared_data / "bench_default" / "dperson021_0"
+    model = load_model("default")
+    mesh = load_scan(person / "open.ply")
+    truth = np.load(person / "open.truth.npz")
+    look = np.array(json.loads((person / "open.json").read_text())["rotation"]) @ [0, 0, 1.0]
+    faces = mesh.faces[face_normals(mesh.vertices, mesh.faces) @ look > 0.3]
+    scan = Scan.from_arrays(mesh.vertices, faces, units="mm")   # unused vertices dropped
+    item = types.SimpleNamespace(scan=scan, index=ClosestPoints.from_scan(scan), name="front")
+    with caplog.at_level("INFO", logger="facefit.fitting.initialization"):
+        pose = judged_automatic_pose(model, item, FrameSettings())
+    assert "searching again with the face alone" in caplog.text
+    face = truth["face"]
+    true_pose = umeyama(model.mean[face], truth["vertices"][face], with_scale=False)
     error = np.linalg.norm(pose.apply(model.mean[face]) - true_pose.apply(model.mean[face]),
                            axis=1)
     assert np.median(error) < 8.0, np.median(error)

@@ -46,7 +46,7 @@ def test_separated_pieces_are_the_face_sized_parts_without_strays():
     cap = np.c_[xy, np.sqrt(90.0**2 - (xy**2).sum(1))]             # a face-sized cap
     table = np.c_[grid(100.0, 4.0), np.zeros(51 * 51)][:, [0, 2, 1]] - [0.0, 150.0, 0.0]
     speck = np.c_[grid(10.0, 3.0), np.zeros(49)] + [0.0, 0.0, 300.0]  # too small a piece
-    strays = np.random.default_rng(2).uniform(-300, 300, (30, 3)) + [0.0, 0.0, 900.0]
+    strays = np.random.default_rng(2).uniform(-300, 300, (30, 3)) + np.array([0.0, 0.0, 900.0])
     points = np.r_[cap, table, speck, strays]
     pieces = separated_pieces(points)
     assert [len(p) for p in pieces] == [len(table), len(cap)]

@@ -7,7 +7,7 @@ import logging
 import numpy as np
 
 from facefit.fitting.correspondences import find_correspondences
-from facefit.fitting.frame_fit import FrameFitter, FrameSettings, best_start
+from facefit.fitting.frame_fit import FrameFitter, FrameResult, FrameSettings, best_start
 from facefit.geometry.alignment import align_automatically, align_from_landmarks
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.mesh import vertex_normals
@@ -24,9 +24,16 @@ log = logging.getLogger(__name__)
 ALIGNMENT_REGIONS = ("face", "ears", "scalp")
 
 
-def alignment_weights(model: FaceModel) -> np.ndarray:
+#: Regions of the second search a doubtful first one gets: a scan seen from one side has
+#: no ears or scalp for the whole head to match (:data:`DOUBTFUL_START_SCORE`).
+FACE_REGIONS = ("face",)
+
+
+def alignment_weights(model: FaceModel, regions: tuple[str, ...] = ALIGNMENT_REGIONS
+                      ) -> np.ndarray:
+    """``(N,)`` weight 1 on the model's ``regions`` (on every vertex when it names none)."""
     weights = np.zeros(model.n_vertices)
-    for name in ALIGNMENT_REGIONS:
+    for name in regions:
         weights[model.regions.get(name, [])] = 1.0
     return weights if weights.any() else np.ones(model.n_vertices)
 
@@ -47,18 +54,20 @@ AUTOMATIC_SEARCH = {"n_hypotheses": 16, "keep_best": 4, "fine_trim": 0.8}
 
 
 def automatic_poses(model: FaceModel, scan: Scan, index: ClosestPoints, name: str, *,
-                    with_scale: bool = True) -> list[Similarity]:
+                    with_scale: bool = True,
+                    regions: tuple[str, ...] = ALIGNMENT_REGIONS) -> list[Similarity]:
     """Candidate model → scan similarities without landmarks, best first.
 
     The global search's best few hypotheses after refinement: its own score (a truncated
-    distance of the model's mean head) can prefer a wrong orientation of a face that is
-    nearly symmetric under it (upside down, with the chin on the brow), so a caller that
-    can judge by a real fit tries each. Rigid without ``with_scale``.
+    distance of the model's mean head, over its ``regions``) can prefer a wrong
+    orientation of a face that is nearly symmetric under it (upside down, with the chin on
+    the brow), so a caller that can judge by a real fit tries each. Rigid without
+    ``with_scale``.
     """
     bounds = {} if with_scale else {"scale_bounds": (1.0, 1.0)}
     result = align_automatically(scan, model.instance(), model.faces,
-                                 model_weights=alignment_weights(model), index=index,
-                                 **AUTOMATIC_SEARCH, **bounds)
+                                 model_weights=alignment_weights(model, regions),
+                                 index=index, **AUTOMATIC_SEARCH, **bounds)
     log.info("%s: automatic alignment (score %.2f mm²)", name, result.score)
     poses = [pose.inverse() for _, pose in result.refined] or [result.transform.inverse()]
     # A head and the same head upside down (turned about its forward axis) fill nearly the
@@ -96,15 +105,43 @@ START_ITERATIONS = 10
 STRAGGLER_FACTOR = 1.4
 
 
+#: A judged start scoring above this (:attr:`FrameResult.score`, mm) is doubtful, and the
+#: search is repeated matching the face alone. Measured with the default model: right
+#: poses 1.1–2.4 on 30 bench scans, 1.5–3.0 on scans seen by one camera; wrong ones 3.6–4.6
+#: (one-camera scans, whose missing ears and scalp the whole head's search cannot match).
+DOUBTFUL_START_SCORE = 3.0
+
+
+def judged_start(fitter: FrameFitter, item, *, iterations: int = START_ITERATIONS,
+                 expression_starts=()) -> FrameResult:
+    """The fit of ``fitter``'s pose and expression from the best automatic-alignment
+    candidate of a scan without landmarks (``item``: anything with the ``scan``, its
+    ``index`` and a ``name``), judged by :func:`facefit.fitting.frame_fit.best_start`.
+
+    A doubtful best (:data:`DOUBTFUL_START_SCORE`) is searched again matching only the
+    model's face (:data:`FACE_REGIONS`), and the better of the two fits is kept. Rigid
+    unless ``fitter.settings.fit_scale``.
+    """
+    model, with_scale = fitter.model, fitter.settings.fit_scale
+    best = None
+    for regions in (ALIGNMENT_REGIONS, FACE_REGIONS):
+        starts = automatic_poses(model, item.scan, item.index, item.name,
+                                 with_scale=with_scale, regions=regions)
+        result = best_start(fitter, item.index, item.scan, starts, iterations=iterations,
+                            expression_starts=expression_starts)
+        if best is None or result.score < best.score:
+            best = result
+        if best.score <= DOUBTFUL_START_SCORE:
+            break
+        log.info("%s: the alignment's best fit scores %.2f (doubtful above %.1f); searching "
+                 "again with the face alone", item.name, best.score, DOUBTFUL_START_SCORE)
+    return best
+
+
 def judged_automatic_pose(model: FaceModel, item, settings: FrameSettings) -> Similarity:
-    """Pose of a scan without landmarks (``item``: anything with the ``scan``, its ``index``
-    and a ``name``): the alignment's candidates, judged by a fit of the model's pose and
-    expression to the scan (:func:`facefit.fitting.frame_fit.best_start`), rigid unless
-    ``settings.fit_scale``."""
-    starts = automatic_poses(model, item.scan, item.index, item.name,
-                             with_scale=settings.fit_scale)
-    return best_start(FrameFitter(model, settings), item.index, item.scan, starts,
-                      iterations=START_ITERATIONS).pose
+    """Pose of a scan without landmarks: :func:`judged_start` with ``model`` and
+    ``settings``."""
+    return judged_start(FrameFitter(model, settings), item).pose
 
 
 def realign_stragglers(model: FaceModel, states: list, identity: np.ndarray,

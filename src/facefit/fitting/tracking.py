@@ -31,10 +31,11 @@ from facefit.fitting.frame_detail import FrameDetail
 from facefit.fitting.frame_fit import (
     EXPRESSION_STARTS,
     FrameFitter,
+    FrameResult,
     FrameSettings,
     best_start,
 )
-from facefit.fitting.initialization import automatic_poses, landmark_pose
+from facefit.fitting.initialization import judged_start, landmark_pose
 from facefit.fitting.inputs import (
     ScanInput,
     expand_frames,
@@ -330,10 +331,8 @@ def _track_frame(frame: ScanInput, model: FaceModel, fitter: FrameFitter, opts: 
     # a warm start must fit well on most of the face, else the frame starts afresh
     reinitialised = result is None or not _plausible(result, opts.warm_start_max_median)
     if reinitialised:
-        starts = _initial_frame_poses(model, frame, opts.fit_scale)
         # a fresh start is a new take: no temporal pull towards the previous frame
-        fresh = best_start(fitter, index, scan, starts, iterations=opts.initial_iterations,
-                           expression_starts=EXPRESSION_STARTS)
+        fresh = _fresh_start(model, frame, fitter, opts)
         if result is None or fresh.score < result.score:
             result = fresh
     if not (result.median <= MAX_MEDIAN_MM and result.accepted >= MIN_ACCEPTED):
@@ -386,9 +385,14 @@ def _plausible(result, max_median: float) -> bool:
     return result.median <= max_median and result.accepted >= PLAUSIBLE_ACCEPTED
 
 
-def _initial_frame_poses(model: FaceModel, frame: ScanInput, with_scale: bool
-                         ) -> list[Similarity]:
-    """Candidate starts of a frame: from its landmarks, else the automatic alignment's."""
-    if frame.landmarks is not None:   # read_scan_input checked the model has ibug68
-        return [landmark_pose(model, frame.landmarks, with_scale=with_scale)]
-    return automatic_poses(model, frame.scan, frame.index, frame.where, with_scale=with_scale)
+def _fresh_start(model: FaceModel, frame: ScanInput, fitter: FrameFitter, opts: TrackOptions
+                 ) -> FrameResult:
+    """A frame's fit from scratch: from its landmarks, else from the automatic alignment's
+    candidates (:func:`facefit.fitting.initialization.judged_start`)."""
+    if frame.landmarks is None:
+        return judged_start(fitter, frame, iterations=opts.initial_iterations,
+                            expression_starts=EXPRESSION_STARTS)
+    # read_scan_input checked the model has ibug68
+    starts = [landmark_pose(model, frame.landmarks, with_scale=opts.fit_scale)]
+    return best_start(fitter, frame.index, frame.scan, starts,
+                      iterations=opts.initial_iterations, expression_starts=EXPRESSION_STARTS)

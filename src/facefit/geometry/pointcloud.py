@@ -241,7 +241,7 @@ def principal_axes(points: np.ndarray, weights: np.ndarray | None = None) -> np.
     return axes
 
 
-def separated_pieces(points: np.ndarray, *, gap_factor: float = 3.0,
+def separated_pieces(points: np.ndarray, *, gap_factor: float = 4.0,
                      min_fraction: float = 0.05, min_extent_mm: float = 60.0,
                      max_pieces: int = 3) -> list[np.ndarray]:
     """The pieces of a point set that lie apart from one another, largest first.

@@ -191,9 +191,10 @@ class DistanceField:
 
 
 #: The whole scan is also searched piece by piece when more than this fraction of its
-#: points lies outside its face-sized pieces (bench scans thinned to 4,000 points: under 1 %
-#: stray; with 5 % uniform outliers, or a table and a box beside the face: 4–5 %).
-STRAY_FRACTION = 0.02
+#: points lies outside its face-sized pieces (:func:`separated_pieces`), or when it has
+#: several. Of the 36 bench scans thinned to 4,000 points, at most 0.4 % are stray; with a
+#: table and a box beside the face 2.6–4.4 %, with 5 % uniform outliers 4.4–4.8 %.
+STRAY_FRACTION = 0.015
 
 
 def search_hypotheses(

@@ -199,7 +199,8 @@ def test_cloud_index_computes_normals_only_for_the_points_it_returns():
 def test_queries_in_morton_order_answer_each_query_as_alone():
     """Many queries are asked in Morton order (for the tree's cache) and put back: every
     answer is the one the query gets in a batch too small to be sorted."""
-    from facefit.geometry.closest import MORTON_MIN_QUERIES, morton_order
+    from facefit.geometry.closest import MORTON_MIN_QUERIES
+    from facefit.geometry.morton import morton_order
 
     v, f = with_hole(*noisy_sphere(3))
     index = ClosestPoints(v, f)
@@ -243,3 +244,23 @@ def test_nearest_plane_query_approximates_the_surface_within_half_an_edge():
     moved = cp.moved(v * 1.1)   # a moved copy answers for its new positions
     np.testing.assert_allclose(moved.nearest_plane_query(q * 1.1)[3], distance * 1.1,
                                rtol=1e-9)
+
+
+def test_a_scan_index_projects_onto_the_planes_of_the_scan_normals():
+    from facefit.geometry.mesh import face_normals, scan_normals
+    from facefit.geometry.scan import Scan
+
+    v, f = with_hole(*noisy_sphere(4))
+    scan = Scan.from_arrays(v, f, units="mm")
+    index = ClosestPoints.from_scan(scan)
+    np.testing.assert_allclose(index.face_normals, scan_normals(scan.vertices, scan.faces)[0])
+    q = scan.vertices[::7] * 1.03
+    r = index.query(q)
+    # the plane point is q projected along its triangle's (smoothed) normal through the
+    # closest surface point
+    offset = np.einsum("ij,ij->i", q - r.surface_point, r.normal)
+    np.testing.assert_allclose(r.plane_point, q - offset[:, None] * r.normal, atol=1e-9)
+    moved = index.moved(scan.vertices * 1.1)   # a deforming mesh has its own normals
+    np.testing.assert_allclose(moved.face_normals, face_normals(scan.vertices * 1.1, scan.faces))
+    with pytest.raises(InvalidInputError, match="triangle_normals"):
+        ClosestPoints(v, f, triangle_normals=np.zeros((3, 3)))

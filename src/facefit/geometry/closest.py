@@ -17,7 +17,8 @@ from scipy.spatial import cKDTree
 
 from facefit.errors import InvalidInputError
 from facefit.geometry._arrays import as_faces, as_points
-from facefit.geometry.mesh import face_border_edges, face_normals, vertex_normals
+from facefit.geometry.mesh import face_border_edges, face_normals, scan_normals, vertex_normals
+from facefit.geometry.morton import morton_order
 from facefit.geometry.pointcloud import CloudNeighbourhoods, estimate_point_normals
 
 __all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
@@ -25,6 +26,9 @@ __all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
 #: Barycentric tolerance for "the closest point lies on this edge / at this vertex". Closest
 #: points on an edge come out of the AABB query with a zero coordinate up to rounding (~1e-12).
 BARY_TOL = 1e-7
+
+#: Fewer queries than this are asked in their own order (sorting would cost more).
+MORTON_MIN_QUERIES = 1000
 
 
 @dataclass
@@ -87,6 +91,10 @@ class ClosestPoints:
         For a point cloud (over these ``vertices``): the source of the normals and the
         border flags, which are then computed only for the points queries return (its
         KD-tree is shared). Overrides ``normals`` and ``boundary_vertices``.
+    triangle_normals : (F, 3) float, optional
+        Unit normals of a mesh's triangles, the planes queries project onto (a scan's:
+        :func:`facefit.geometry.mesh.scan_normals`); default each triangle's own. A
+        :meth:`moved` copy has its own.
     """
 
     def __init__(
@@ -97,6 +105,7 @@ class ClosestPoints:
         normals: np.ndarray | None = None,
         boundary_vertices: np.ndarray | None = None,
         neighbourhoods: CloudNeighbourhoods | None = None,
+        triangle_normals: np.ndarray | None = None,
     ) -> None:
         v = as_points(vertices, "vertices", rows="V", min_rows=1, finite=True, contiguous=True)
         f = np.zeros((0, 3), np.int64) if faces is None else np.asarray(faces)
@@ -115,6 +124,11 @@ class ClosestPoints:
             return
         if len(f):
             self._index_triangles()
+            if triangle_normals is not None:
+                n = np.asarray(triangle_normals, dtype=np.float64)
+                if n.shape != f.shape:
+                    raise InvalidInputError(f"triangle_normals must be {f.shape}, got {n.shape}")
+                self.face_normals = n
             self.normals = None
             self._border_edge = face_border_edges(f)
             if boundary_vertices is None:  # the ends of those edges (one edge count for both)
@@ -236,7 +250,8 @@ class ClosestPoints:
     @classmethod
     def from_scan(cls, scan) -> ClosestPoints:
         """Index a :class:`facefit.geometry.scan.Scan` (keeps its normals and borders; a
-        cloud's are computed only where queries land, see :class:`CloudNeighbourhoods`)."""
+        cloud's are computed only where queries land, see :class:`CloudNeighbourhoods`; a
+        mesh's triangles project onto the planes of :func:`~facefit.geometry.mesh.scan_normals`)."""
         cloud = scan.own_neighbourhoods() if scan.is_point_cloud else None
         if cloud is not None:
             return cls(scan.vertices, scan.faces, neighbourhoods=cloud)
@@ -246,6 +261,8 @@ class ClosestPoints:
             scan.faces,
             normals=scan.normals if scan.is_point_cloud else None,
             boundary_vertices=border if len(border) == len(scan.vertices) else None,
+            triangle_normals=None if scan.is_point_cloud
+            else scan_normals(scan.vertices, scan.faces)[0],
         )
 
     def nearest_vertex(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -386,7 +403,7 @@ class ClosestPoints:
         tri = self.faces[fidx]
         bary = _barycentric(closest, *(self.vertices[tri[:, k]] for k in range(3)))
         n = self.face_normals[fidx]
-        offset = np.einsum("ij,ij->i", q - self.vertices[tri[:, 0]], n)
+        offset = np.einsum("ij,ij->i", q - closest, n)   # the plane through the closest point
         plane = q - offset[:, None] * n
         degenerate = ~np.any(n != 0, axis=1)
         plane[degenerate] = closest[degenerate]
@@ -432,32 +449,6 @@ def paper_distance(
     d_plane = np.einsum("ij,ij->i", q - result.plane_point, q - result.plane_point)
     use_plane = d_plane < d_vertex
     return np.where(use_plane, d_plane, d_vertex), use_plane
-
-
-#: Fewer queries than this are asked in their own order (sorting would cost more).
-MORTON_MIN_QUERIES = 1000
-
-
-def morton_order(points: np.ndarray, *, bits: int = 10) -> np.ndarray:
-    """``(Q,)`` permutation that sorts ``points`` ``(Q, 3)`` along a Morton (Z-order) curve
-    over their bounding box, ``bits`` per axis: nearby points end up near in the order."""
-    lo = points.min(axis=0)
-    extent = np.maximum(points.max(axis=0) - lo, 1e-12)
-    cells = ((points - lo) / extent * (2**bits - 1)).astype(np.uint64)
-    code = np.zeros(len(points), dtype=np.uint64)
-    for axis in range(3):
-        spread = _spread_bits(cells[:, axis])
-        code |= spread << np.uint64(axis)
-    return np.argsort(code, kind="stable")
-
-
-def _spread_bits(x: np.ndarray) -> np.ndarray:
-    """Insert two zero bits between the low 10 bits of each ``x`` (uint64)."""
-    x = x & np.uint64(0x3FF)
-    x = (x | (x << np.uint64(16))) & np.uint64(0x030000FF)
-    x = (x | (x << np.uint64(8))) & np.uint64(0x0300F00F)
-    x = (x | (x << np.uint64(4))) & np.uint64(0x030C30C3)
-    return (x | (x << np.uint64(2))) & np.uint64(0x09249249)
 
 
 def _unit(n: np.ndarray) -> np.ndarray:

@@ -24,8 +24,8 @@ from facefit.geometry.mesh import (
     boundary_vertex_mask,
     connected_pieces,
     face_cross_products,
+    scan_normals,
     triangle_areas,
-    vertex_normals,
 )
 from facefit.geometry.pointcloud import CloudNeighbourhoods
 from facefit.geometry.scan_readers import MAX_VERTICES, read_with_trimesh, read_xyz
@@ -346,7 +346,7 @@ def _build_scan(
     v = v * to_mm
     if len(f):
         f = _orient_outwards(v, f, face_pieces, where)
-        normals = vertex_normals(v, f)
+        _, normals = scan_normals(v, f)   # of the shape, not of the scanner's noise
         boundary = boundary_vertex_mask(f, len(v))
         cloud = None
     else:

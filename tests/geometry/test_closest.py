@@ -247,8 +247,8 @@ def test_nearest_plane_query_approximates_the_surface_within_half_an_edge():
 
 
 def test_a_scan_index_projects_onto_the_planes_of_the_scan_normals():
-    from facefit.geometry.mesh import face_normals, scan_normals
-    from facefit.geometry.scan import Scan
+    from facefit.geometry.mesh import face_normals
+    from facefit.geometry.scan import Scan, scan_normals
 
     v, f = with_hole(*noisy_sphere(4))
     scan = Scan.from_arrays(v, f, units="mm")

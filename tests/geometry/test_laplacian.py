@@ -9,7 +9,7 @@ import scipy.sparse as sp
 import trimesh
 
 from facefit.errors import InvalidInputError
-from facefit.geometry.laplacian import detail, laplacian, mass_matrix
+from facefit.geometry.laplacian import detail, laplacian, mass_matrix, smoothed_vertices
 
 
 def grid(n: int = 6, spacing: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
@@ -104,3 +104,16 @@ def test_bad_arguments():
         laplacian(v, f + 100)
     with pytest.raises(InvalidInputError):
         detail(laplacian(v, f), v[:3])
+
+
+def test_smoothing_keeps_a_plane_flat_and_lonely_vertices_put():
+    x, y = np.meshgrid(np.arange(5.0), np.arange(5.0))
+    v = np.c_[x.ravel(), y.ravel(), np.zeros(25)]
+    ids = np.arange(25).reshape(5, 5)
+    f = np.r_[np.c_[ids[:-1, :-1].ravel(), ids[1:, :-1].ravel(), ids[:-1, 1:].ravel()],
+              np.c_[ids[1:, :-1].ravel(), ids[1:, 1:].ravel(), ids[:-1, 1:].ravel()]]
+    v = np.r_[v, [[9.0, 9.0, 9.0]]]             # in no triangle
+    out = smoothed_vertices(v, f, iterations=3)
+    np.testing.assert_array_equal(out[:-1, 2], 0.0)
+    np.testing.assert_array_equal(out[-1], [9.0, 9.0, 9.0])
+    np.testing.assert_allclose(out[12], v[12])   # the centre of a symmetric grid stays

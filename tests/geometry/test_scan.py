@@ -10,6 +10,8 @@ import trimesh
 from _geometry_helpers import sampled_cap
 
 from facefit.errors import FileFormatError, InvalidInputError
+from facefit.geometry.laplacian import smoothed_vertices
+from facefit.geometry.mesh import face_normals
 from facefit.geometry.pointcloud import estimate_point_normals
 from facefit.geometry.scan import (
     CLOUD_SUFFIXES,
@@ -18,6 +20,7 @@ from facefit.geometry.scan import (
     Scan,
     infer_units,
     load_scan,
+    scan_normals,
 )
 
 
@@ -276,3 +279,26 @@ def test_a_large_flat_piece_does_not_turn_the_face_inside_out():
     # the cap alone, wound inwards, is still flipped
     inward = Scan.from_arrays(cap.vertices, cap.faces[:, ::-1], units="mm")
     assert _outward_fraction(inward, np.ones(inward.n_vertices, bool)) > 0.99
+
+
+def test_scan_normals_follow_the_shape_not_the_noise():
+    # A 90 mm sphere at ~1.7 mm edges with 0.4 mm of noise along the normals, as a noisy
+    # scanner gives: its triangles' own normals are tens of degrees off the sphere's, the
+    # smoothed shape's a few.
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=90.0)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    radial = v / np.linalg.norm(v, axis=1, keepdims=True)
+    noisy = v + radial * np.random.default_rng(0).normal(0.0, 0.4, (len(v), 1))
+    centres = noisy[f].mean(axis=1)
+    true = centres / np.linalg.norm(centres, axis=1, keepdims=True)
+
+    def degrees(n):
+        return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n, true), -1, 1)))
+
+    triangles, vertices = scan_normals(noisy, f)
+    assert np.median(degrees(face_normals(noisy, f))) > 15.0
+    assert np.median(degrees(triangles)) < 6.0
+    assert np.median(np.degrees(np.arccos(np.einsum("ij,ij->i", vertices, radial)))) < 4.0
+    # smoothing moves the surface by about the noise, not more: the sphere shrinks a little
+    radius = np.linalg.norm(smoothed_vertices(noisy, f), axis=1)
+    assert abs(np.median(radius) - 90.0) < 0.1

@@ -17,9 +17,10 @@ from scipy.spatial import cKDTree
 
 from facefit.errors import InvalidInputError
 from facefit.geometry._arrays import as_faces, as_points
-from facefit.geometry.mesh import face_border_edges, face_normals, scan_normals, vertex_normals
+from facefit.geometry.mesh import face_border_edges, face_normals, vertex_normals
 from facefit.geometry.morton import morton_order
 from facefit.geometry.pointcloud import CloudNeighbourhoods, estimate_point_normals
+from facefit.geometry.scan import scan_normals
 
 __all__ = ["ClosestPointResult", "ClosestPoints", "paper_distance"]
 
@@ -93,7 +94,7 @@ class ClosestPoints:
         KD-tree is shared). Overrides ``normals`` and ``boundary_vertices``.
     triangle_normals : (F, 3) float, optional
         Unit normals of a mesh's triangles, the planes queries project onto (a scan's:
-        :func:`facefit.geometry.mesh.scan_normals`); default each triangle's own. A
+        :func:`facefit.geometry.scan.scan_normals`); default each triangle's own. A
         :meth:`moved` copy has its own.
     """
 
@@ -251,7 +252,7 @@ class ClosestPoints:
     def from_scan(cls, scan) -> ClosestPoints:
         """Index a :class:`facefit.geometry.scan.Scan` (keeps its normals and borders; a
         cloud's are computed only where queries land, see :class:`CloudNeighbourhoods`; a
-        mesh's triangles project onto the planes of :func:`~facefit.geometry.mesh.scan_normals`)."""
+        mesh's triangles project onto the planes of :func:`~facefit.geometry.scan.scan_normals`)."""
         cloud = scan.own_neighbourhoods() if scan.is_point_cloud else None
         if cloud is not None:
             return cls(scan.vertices, scan.faces, neighbourhoods=cloud)

@@ -162,3 +162,17 @@ def detail(lap: sp.spmatrix, vertices: np.ndarray) -> np.ndarray:
     if lap.shape != (len(v), len(v)):
         raise InvalidInputError(f"Laplacian {lap.shape} does not match {len(v)} vertices")
     return np.asarray(lap @ v)
+
+
+def smoothed_vertices(vertices: np.ndarray, faces: np.ndarray, *, iterations: int = 2,
+                      step: float = 0.5) -> np.ndarray:
+    """The vertices ``(V, 3)`` after ``iterations`` steps of umbrella smoothing, each moving a
+    vertex ``step`` of the way to the mean of its edge neighbours (the uniform Laplacian;
+    vertices in no triangle stay). For normals that follow a scan's shape, not its noise."""
+    lap = laplacian(vertices, faces, kind="uniform")
+    degree = lap.diagonal()
+    inverse = sp.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1e-300), 0.0))
+    out = np.asarray(vertices, dtype=np.float64).copy()
+    for _ in range(iterations):
+        out -= step * (inverse @ (lap @ out))   # x + step (mean of neighbours − x)
+    return out

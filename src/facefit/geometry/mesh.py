@@ -21,9 +21,7 @@ __all__ = [
     "face_border_edges",
     "face_cross_products",
     "face_normals",
-    "scan_normals",
     "smallest_eigenvectors",
-    "smoothed_vertices",
     "triangle_areas",
     "unit_vectors",
     "vertex_normals",
@@ -100,38 +98,6 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n = np.stack([np.bincount(corners, weights=np.repeat(cross[:, c], 3), minlength=len(v))
                   for c in range(3)], axis=1)
     return unit_vectors(n)
-
-
-def smoothed_vertices(vertices: np.ndarray, faces: np.ndarray, *, iterations: int = 2,
-                      step: float = 0.5) -> np.ndarray:
-    """The vertices ``(V, 3)`` after ``iterations`` steps of umbrella smoothing, each moving a
-    vertex ``step`` of the way to the mean of its edge neighbours (vertices in no triangle
-    stay). For normals that follow a scan's shape rather than its noise."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(v), len(v)))
-    adjacency.data[:] = 1.0                      # an edge of two triangles counts once
-    degree = np.asarray(adjacency.sum(axis=1)).ravel()
-    mean = sp.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
-    lonely = degree == 0
-    out = v.copy()
-    for _ in range(iterations):
-        moved = out + step * (mean @ out - out)
-        moved[lonely] = out[lonely]
-        out = moved
-    return out
-
-
-def scan_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit face ``(F, 3)`` and vertex ``(V, 3)`` normals of a scanned mesh, taken on its
-    :func:`smoothed_vertices`: scanner noise of 0.4 mm tilts a 1.5 mm triangle's normal by
-    about 30°, which rejects good pairs and tilts the planes a fit projects onto (the bench
-    scans with that noise, no landmarks: vertex error 0.73–1.29 mm with their own normals,
-    0.49–0.64 with these); two steps move the vertices by little more than the noise."""
-    smooth = smoothed_vertices(vertices, faces)
-    return face_normals(smooth, faces), vertex_normals(smooth, faces)
 
 
 def unit_vectors(n: np.ndarray) -> np.ndarray:

@@ -10,8 +10,8 @@ import pytest
 from _synthetic import clutter, stray_points
 from scipy.spatial.transform import Rotation
 
-from facefit.fitting.frame_fit import FrameSettings
-from facefit.fitting.initialization import judged_automatic_pose
+from facefit.fitting.frame_fit import FrameResult, FrameSettings
+from facefit.fitting.initialization import doubtful_alignment_warning, judged_automatic_pose
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.mesh import face_normals
 from facefit.geometry.scan import Scan, load_scan
@@ -71,3 +71,13 @@ def test_a_scan_seen_by_one_camera_is_searched_again_with_the_face_alone(shared_
     error = np.linalg.norm(pose.apply(model.mean[face]) - true_pose.apply(model.mean[face]),
                            axis=1)
     assert np.median(error) < 8.0, np.median(error)
+
+
+def test_a_doubtful_alignment_is_reported_naming_the_scan():
+    pose = Similarity(1.0, np.eye(3), np.zeros(3))
+    # score = median / matched fraction²: 1.65 / 0.62² = 4.3 (a one-camera scan misaligned)
+    warning = doubtful_alignment_warning("side.ply", FrameResult(pose, np.zeros(2), 1.65, 0.62))
+    assert warning.startswith("side.ply: doubtful automatic alignment")
+    assert "scores 4.3" in warning and "62% of the face" in warning
+    assert doubtful_alignment_warning("ok.ply", FrameResult(pose, np.zeros(2), 0.9, 0.8)) \
+        is None   # 1.4: a bench scan's right pose

@@ -125,17 +125,30 @@ def judged_start(fitter: FrameFitter, item, *, iterations: int = START_ITERATION
     model, with_scale = fitter.model, fitter.settings.fit_scale
     best = None
     for regions in (ALIGNMENT_REGIONS, FACE_REGIONS):
+        if best is not None:
+            if best.score <= DOUBTFUL_START_SCORE:
+                break
+            log.info("%s: the alignment's best fit scores %.2f (doubtful above %.1f); "
+                     "searching again with the face alone", item.name, best.score,
+                     DOUBTFUL_START_SCORE)
         starts = automatic_poses(model, item.scan, item.index, item.name,
                                  with_scale=with_scale, regions=regions)
         result = best_start(fitter, item.index, item.scan, starts, iterations=iterations,
                             expression_starts=expression_starts)
         if best is None or result.score < best.score:
             best = result
-        if best.score <= DOUBTFUL_START_SCORE:
-            break
-        log.info("%s: the alignment's best fit scores %.2f (doubtful above %.1f); searching "
-                 "again with the face alone", item.name, best.score, DOUBTFUL_START_SCORE)
     return best
+
+
+def doubtful_alignment_warning(where: str, result: FrameResult) -> str | None:
+    """The warning for a scan whose judged automatic alignment stayed doubtful
+    (:data:`DOUBTFUL_START_SCORE`), or None."""
+    if result.score <= DOUBTFUL_START_SCORE:
+        return None
+    return (f"{where}: doubtful automatic alignment (its best fit scores {result.score:.1f}; "
+            f"right poses score under {DOUBTFUL_START_SCORE:g}: {result.median:.2f} mm median "
+            f"on {result.accepted:.0%} of the face); check this fit, or give the scan "
+            f"landmarks")
 
 
 def judged_automatic_pose(model: FaceModel, item, settings: FrameSettings) -> Similarity:

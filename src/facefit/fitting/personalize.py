@@ -36,7 +36,7 @@ from facefit.errors import InvalidInputError
 from facefit.fitting.checks import check_face_overlap, check_face_shape
 from facefit.fitting.correctives import with_expression_correctives
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
-from facefit.fitting.frame_fit import FrameSettings
+from facefit.fitting.frame_fit import FrameFitter, FrameSettings
 from facefit.fitting.guidance import (
     automatic_landmark_detector,
     automatic_landmark_metrics,
@@ -44,7 +44,8 @@ from facefit.fitting.guidance import (
     guided_retry,
 )
 from facefit.fitting.initialization import (
-    judged_automatic_pose,
+    doubtful_alignment_warning,
+    judged_start,
     landmark_pose,
     realign_stragglers,
 )
@@ -334,8 +335,9 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
 
     aligned(0)
     # each scan's search is independent and mostly libigl queries, which hold the GIL
-    searched = iter(fork_map(lambda item: judged_automatic_pose(model, item, settings),
+    searched = iter(fork_map(lambda item: judged_start(FrameFitter(model, settings), item),
                              unmarked, jobs=jobs, done=aligned))
+    doubtful: dict[int, str] = {}   # scan → the warning its alignment earned
     # MediaPipe runs here, never in a forked worker: a process forked from one that has
     # run it crashes when it runs it again (glibc: "unaligned tcache chunk")
     detect = automatic_landmark_detector(model, opts.auto_landmarks and bool(unmarked))
@@ -348,7 +350,11 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                 model, item.landmarks)
             state.pose = landmark_pose(model, item.landmarks, with_scale=opts.fit_scale)
         else:
-            state.pose = next(searched)
+            start = next(searched)
+            state.pose = start.pose
+            warning = doubtful_alignment_warning(str(item.scan.path or item.name), start)
+            if warning:
+                doubtful[k] = warning
             state.auto_landmarks = detect(item.scan, state.pose) if detect else None
         # the fit may correct the initial scale, not shrink the model onto a patch of the scan
         state.scale_bounds = (state.pose.scale / SCALE_FREEDOM, state.pose.scale * SCALE_FREEDOM)
@@ -448,6 +454,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
             warning = automatic_landmark_warning(str(state.scan.path or state.name),
                                                  fit.metrics["automatic_landmarks"])
             fit.warnings.extend([warning] if warning else [])
+        fit.warnings.extend([doubtful[k]] if k in doubtful else [])
         for message in fit.warnings:
             log.warning("%s", message)
         warnings.extend(fit.warnings)

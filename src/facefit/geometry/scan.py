@@ -110,13 +110,11 @@ class Scan:
         Triangles; ``(0, 3)`` for a point cloud.
     normals : (V, 3) float64
         Unit vertex normals, oriented outwards (away from the scan's interior / towards the
-        cameras). For meshes, area-weighted normals of the lightly smoothed surface, so
-        scanner noise does not tilt them (:func:`scan_normals`); PCA
-        of neighbours for clouds.
+        cameras): of the smoothed surface for meshes (:func:`scan_normals`), PCA for clouds.
     path : Path or None
         The file it came from.
-    units : str
-        Unit of the file: ``"mm"``, ``"cm"`` or ``"m"``.
+    units : {"mm", "cm", "m"}
+        Unit of the file.
     to_mm : float
         Factor that was applied to the file's coordinates (divide by it to write back).
     boundary_vertices : (V,) bool
@@ -360,8 +358,7 @@ def _build_scan(
             if normals.shape != v.shape:
                 raise InvalidInputError(f"{where}: normals must have shape {v.shape}, got "
                                         f"{normals.shape}")
-        # one neighbour query per point serves both its normal and its rim test, made when
-        # the point is first asked for
+        # one neighbour query per point, made on first use, gives its normal and rim flag
         cloud = CloudNeighbourhoods(v, normals=normals)
         v, normals, boundary = cloud.points, cloud.given_normals, None
     return Scan(
@@ -378,12 +375,9 @@ def _build_scan(
 
 
 def scan_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit face ``(F, 3)`` and vertex ``(V, 3)`` normals of a scanned mesh, taken on its
-    :func:`~facefit.geometry.laplacian.smoothed_vertices`: scanner noise of 0.4 mm tilts a
-    1.5 mm triangle's normal by about 30°, which rejects good pairs and tilts the planes a
-    fit projects onto (the bench scans with that noise, no landmarks: vertex error
-    0.73–1.29 mm with their own normals, 0.49–0.64 with these); two steps move the
-    vertices by little more than the noise."""
+    """Unit face ``(F, 3)`` and vertex ``(V, 3)`` normals of a scanned mesh, of its
+    :func:`~facefit.geometry.laplacian.smoothed_vertices`: 0.4 mm of noise tilts a 1.5 mm
+    triangle by ~30° (bench scans with it, no landmarks: 0.73–1.29 → 0.49–0.64 mm)."""
     smooth = smoothed_vertices(vertices, faces)
     return face_normals(smooth, faces), vertex_normals(smooth, faces)
 

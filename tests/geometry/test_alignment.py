@@ -42,37 +42,29 @@ def test_align_from_landmarks_ignores_a_mislabelled_point():
     np.testing.assert_allclose(est.apply(scan_lm[:30]), model[:30], atol=1e-6)
 
 
-def test_align_automatically_any_orientation():
+@pytest.mark.parametrize(("cluttered", "seed", "first_rotation"), [(False, 5, 10),
+                                                                    (True, 8, 20)])
+def test_align_automatically_any_orientation(cluttered, seed, first_rotation):
+    # Cluttered: a floor under the head and a box beside it (separate pieces, as a
+    # scanner's table and props), so the scene's front-most points are not the face's and
+    # the search has to look for it piece by piece (searched as one piece, the second pose
+    # landed the head on the floor: 158 mm).
     v, f = bumpy_half_head(4)
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     for k in range(3):
-        pose = Similarity(1.0, Rotation.random(random_state=10 + k).as_matrix(),
+        pose = Similarity(1.0, Rotation.random(random_state=first_rotation + k).as_matrix(),
                           rng.uniform(-300, 300, 3))
-        scan = Scan.from_arrays(pose.apply(v), f)
+        head = pose.apply(v)
+        if cluttered:
+            junk_v, junk_f = clutter(head, rng)
+            scan = Scan.from_arrays(np.r_[head, junk_v], np.r_[f, junk_f + len(head)])
+        else:
+            scan = Scan.from_arrays(head, f)
         res = align_automatically(scan, v, f)
-        err = np.linalg.norm(res.transform.apply(scan.vertices) - v, axis=1)
+        err = np.linalg.norm(res.transform.apply(head) - v, axis=1)
         # Same surface, unknown pose: recovered to well under a millimetre.
         assert np.median(err) < 0.3, (k, np.median(err))
         assert res.hypotheses_tried > 100
-
-
-def test_align_automatically_finds_the_face_beside_clutter():
-    # A floor under the head and a box beside it (separate pieces, as a scanner's table and
-    # props): the scene's front-most points are then not the face's, and the search has to
-    # look for it piece by piece.
-    v, f = bumpy_half_head(4)
-    rng = np.random.default_rng(8)
-    for k in range(3):
-        pose = Similarity(1.0, Rotation.random(random_state=20 + k).as_matrix(),
-                          rng.uniform(-300, 300, 3))
-        head = pose.apply(v)
-        junk_v, junk_f = clutter(head, rng)
-        scan = Scan.from_arrays(np.r_[head, junk_v], np.r_[f, junk_f + len(head)])
-        res = align_automatically(scan, v, f)
-        err = np.linalg.norm(res.transform.apply(head) - v, axis=1)
-        # as on the clean surface (searched as one piece, the second pose lands the head
-        # on the floor: 158 mm)
-        assert np.median(err) < 0.3, (k, np.median(err))
 
 
 def _truth_scan_to_model(scan: Scan, meta: dict) -> Similarity:

@@ -256,14 +256,17 @@ class ClosestPoints:
         cloud = scan.own_neighbourhoods() if scan.is_point_cloud else None
         if cloud is not None:
             return cls(scan.vertices, scan.faces, neighbourhoods=cloud)
-        border = scan.boundary_vertices
+        border, planes = scan.boundary_vertices, None
+        if not scan.is_point_cloud:   # kept from loading, else computed here
+            kept = scan.face_normals
+            planes = kept if kept is not None and kept.shape == scan.faces.shape \
+                else scan_normals(scan.vertices, scan.faces)[0]
         return cls(
             scan.vertices,
             scan.faces,
             normals=scan.normals if scan.is_point_cloud else None,
             boundary_vertices=border if len(border) == len(scan.vertices) else None,
-            triangle_normals=None if scan.is_point_cloud
-            else scan_normals(scan.vertices, scan.faces)[0],
+            triangle_normals=planes,
         )
 
     def nearest_vertex(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

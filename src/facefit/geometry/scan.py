@@ -127,6 +127,8 @@ class Scan:
         (reading ``normals`` or ``boundary_vertices`` computes all of them; a
         :class:`facefit.geometry.closest.ClosestPoints` index asks only for the points it
         returns).
+    face_normals : (F, 3) float64 or None
+        A mesh's unit triangle normals from :func:`scan_normals`, kept for its index.
     """
 
     vertices: np.ndarray
@@ -139,6 +141,7 @@ class Scan:
     source_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     neighbourhoods: CloudNeighbourhoods | None = field(default=None, repr=False,
                                                        compare=False)
+    face_normals: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def is_point_cloud(self) -> bool:
@@ -247,10 +250,6 @@ def _check_units_arg(units: str) -> None:
         raise InvalidInputError(f"units must be 'auto', 'mm', 'cm' or 'm', got {units!r}")
 
 
-#: PLY property types and their sizes in bytes.
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
-              "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
-              "float": 4, "float32": 4, "double": 8, "float64": 8}
 def infer_units(extent: float) -> str:
     """Pick the unit in which ``extent`` (the largest bounding-box side) is head-sized.
 
@@ -349,7 +348,7 @@ def _build_scan(
     v = v * to_mm
     if len(f):
         f = _orient_outwards(v, f, face_pieces, where)
-        _, normals = scan_normals(v, f)   # of the shape, not of the scanner's noise
+        triangle_normals, normals = scan_normals(v, f)   # of the shape, not the noise
         boundary = boundary_vertex_mask(f, len(v))
         cloud = None
     else:
@@ -360,7 +359,7 @@ def _build_scan(
                                         f"{normals.shape}")
         # one neighbour query per point, made on first use, gives its normal and rim flag
         cloud = CloudNeighbourhoods(v, normals=normals)
-        v, normals, boundary = cloud.points, cloud.given_normals, None
+        v, normals, boundary, triangle_normals = cloud.points, cloud.given_normals, None, None
     return Scan(
         vertices=v,
         faces=f,
@@ -371,6 +370,7 @@ def _build_scan(
         boundary_vertices=boundary,
         source_indices=source,
         neighbourhoods=cloud,
+        face_normals=triangle_normals,
     )
 
 

@@ -106,6 +106,30 @@ def test_pass2_recovers_the_scans_far_better_than_pass1(model, person, fitted):
             assert fit.metrics["personalized"][side]["rms"] < fit.metrics["generic"][side]["rms"]
 
 
+def test_identity_refinement_leaves_the_persons_detail_to_the_offsets(model, person, fitted):
+    # Pass 1 fits the identity with U* = 0, so the person's 2 mm detail bends the identity,
+    # which slides vertices along the surface (a surface distance does not see it). The
+    # refinement refits θ beside a smooth U*. Vertex error (median, mm, scan frame) against
+    # the truth: measured 0.093 on every scan without the refinement, 0.016 with it (the
+    # identity fit alone against the detail-free person: 0.18-0.22 and 0.045).
+    unrefined = personalize(model, person["scans"], person["landmarks"],
+                            refinement_iterations=0)
+    for k, (pose, psi) in enumerate(zip(POSES, EXPRESSIONS, strict=True)):
+        truth = pose.apply(person["truths"][k])
+        errors = {}
+        for name, result in (("refined", fitted), ("unrefined", unrefined)):
+            fit = result.fits[k]
+            errors[name] = np.median(np.linalg.norm(
+                fit.pose.apply(fit.personalized_vertices)[: len(truth)] - truth, axis=1))
+        assert errors["unrefined"] > 0.06
+        assert errors["refined"] < 0.03
+        fit = fitted.fits[k]
+        generic = np.linalg.norm(fit.generic_pose.apply(fit.generic_vertices)
+                                 - pose.apply(model.instance(person["theta"], psi)), axis=1)
+        assert np.median(generic) < 0.08
+    assert [r["pass"] for r in fitted.history].count("refinement") == 10
+
+
 def test_personalized_model_is_the_person(model, person, fitted, tmp_path):
     # Mean + U* with the fitted identity, neutral expression, against the true neutral person,
     # compared in the neutral scan's frame (the model frame itself is only defined up to the

@@ -210,6 +210,10 @@ class PassFitter:
         self.pairs = exclusive_pairs(self.source.expression_names)
         self.directions: np.ndarray | None = None
         self.fixed_identity = False
+        #: Cauchy-weigh the plane pairs (``options.robust_scale``): while the identity is
+        #: free, so that what the model cannot express does not bend it; pass 2, whose
+        #: ``U*`` is to take exactly that detail, switches it off.
+        self.robust = True
         #: Worker processes for the scans' correspondences (None: ``$FACEFIT_JOBS``, else
         #: one per core; see :class:`facefit._parallel.ForkedPool`).
         self.jobs: int | None = None
@@ -355,8 +359,8 @@ class PassFitter:
             keywords = {"max_distance": max_distance, "landmark_weight": landmark_schedule(it),
                         "auto_landmark_weight": auto_landmark_schedule(it)
                         if auto_landmark_schedule else 0.0,
-                        "robust_scale": None if offsets is not None else annealed(
-                            *o.robust_scale, it, iterations)}
+                        "robust_scale": annealed(*o.robust_scale, it, iterations)
+                        if self.robust else None}
             found = pool.map([(k, identity, offsets, state.pose, state.expression, keywords)
                               for k, state in enumerate(self.states)])
             data = []
@@ -438,3 +442,36 @@ class PassFitter:
         """``U*`` ``(N, 3)`` from the scalar offsets along :attr:`directions`."""
         return None if offsets is None else offsets[:, None] * self.directions
 
+
+def refined_identity(model: FaceModel, states: list[ScanState], identity: np.ndarray,
+                     opts: PersonalizeOptions, *, progress: ProgressCallback | None = None,
+                     jobs: int | None = None) -> tuple[np.ndarray, list[dict]]:
+    """The identity after pass 1, refined jointly with a smooth ``U*`` that is then dropped
+    (``opts.refinement_*``; see :class:`facefit.fitting.personalize.PersonalizeOptions`).
+
+    Parameters
+    ----------
+    model : FaceModel
+        The coarse model pass 1 fitted.
+    states : list of ScanState
+        Pass 1's scans; their expressions and poses are refined in place.
+    identity : (n_id,)
+        Pass 1's ``θ``.
+
+    Returns
+    -------
+    identity : (n_id,)
+    history : list of dict
+        One record per iteration, labelled ``"refinement"``.
+    """
+    refiner = PassFitter(model, states, dataclasses.replace(
+        opts, regularizer_weight=opts.refinement_regularizer,
+        offset_weight=opts.refinement_offset_weight), progress)
+    refiner.jobs = jobs
+    refiner.directions = vertex_normals(model.instance(identity, model.expression_vector()),
+                                        model.faces)
+    weight = opts.landmark_weight * opts.refinement_landmark_weight
+    identity, _ = refiner.run(identity, np.zeros(model.n_vertices),
+                              iterations=opts.refinement_iterations,
+                              landmark_schedule=lambda it: weight, label="refinement")
+    return identity, refiner.history

@@ -6,7 +6,9 @@ minimising
 
     E = λ Σ_k E_d(M_k) + γ Σ_k Φ(L U*) + priors,   M_k = M(θ, ψ_k) + U*
 
-in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``; (2) over
+in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``, then refined
+jointly with a smooth ``U*`` that takes the person's bumps and dents (and is dropped), so
+the identity does not slide the features along the surface to imitate them; (2) over
 ``ψ_1..ψ_K``, ``U*`` and the poses with the pass-1 ``θ`` (``pass2_identity`` frees it), on
 a subdivided model so ``U*`` can hold detail finer than the model mesh. Each outer
 iteration refreshes the correspondences (model to scan as point-to-plane rows, plus the
@@ -60,7 +62,7 @@ from facefit.fitting.metrics import (
     fit_to_scan_distances,
     scan_to_fit_distances,
 )
-from facefit.fitting.passes import PassFitter, ProgressCallback, ScanState
+from facefit.fitting.passes import PassFitter, ProgressCallback, ScanState, refined_identity
 from facefit.fitting.priors import DEFAULT_FROZEN_EXPRESSIONS
 from facefit.fitting.scan_fits import ScanFit, score_fit
 from facefit.geometry.mesh import vertex_normals
@@ -165,6 +167,17 @@ class PersonalizeOptions(KeywordOptions):
         down-weighted when far off) relative to one model vertex's data term at the start
         of a guided pass 1; it decays to 0 by its end, so the geometry alone decides the
         fit.
+    refinement_iterations : int
+        Iterations of the identity refinement after pass 1 (0 skips it): ``θ``, ``ψ_k`` and
+        the poses again on the coarse model, jointly with a smooth ``U*`` that is then
+        dropped. A person's bumps and dents are otherwise fitted by the identity, which
+        bends the face's features along the surface to imitate them (on the exact bench,
+        a 2 mm dent beside an eye moved its corner 2.5 mm); here ``U*`` takes them.
+    refinement_regularizer, refinement_offset_weight : float
+        γ and μ of the refinement's ``U*``: smoother (larger γ) than pass 2's, which must
+        hold fine detail, and free enough (small μ) to take the bumps.
+    refinement_landmark_weight : float
+        Landmark weight of the refinement, relative to ``landmark_weight``.
     """
 
     pass1_iterations: int = 10
@@ -192,6 +205,10 @@ class PersonalizeOptions(KeywordOptions):
     expression_correctives: bool = True
     auto_landmarks: bool = True
     auto_landmark_weight: float = 2.0
+    refinement_iterations: int = 10
+    refinement_regularizer: float = 2.0
+    refinement_offset_weight: float = 0.03
+    refinement_landmark_weight: float = 0.1
 
 
 @dataclasses.dataclass
@@ -384,10 +401,17 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                                  label="pass 1 (realigned)")
     _check_overlap(model, fitter)
     check_face_shape(model, identity, ", ".join(str(s.scan.path or s.name) for s in states))
+    timings["pass1"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    refinement_history: list[dict] = []
+    if opts.refinement_iterations:
+        identity, refinement_history = refined_identity(model, states, identity, opts,
+                                                        progress=progress, jobs=jobs)
     identity_1 = identity.copy()
     generic = [(s.pose, s.expression.copy(), model.instance(identity, s.expression))
                for s in states]
-    timings["pass1"] = time.perf_counter() - t0
+    timings["refinement"] = time.perf_counter() - t0
 
     # Pass 2: jointly with the shared offsets U*, on the (subdivided) model.
     t0 = time.perf_counter()
@@ -396,6 +420,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     fine = fitter2.model
     resolution = fine.n_vertices / model.n_vertices
     fitter2.fixed_identity = not opts.pass2_identity
+    fitter2.robust = False
     # U* along the normals of the person's fitted neutral (see normal_offset_step)
     fitter2.directions = vertex_normals(fitter2.instance(identity, model.expression_vector(),
                                                          None), fine.faces)
@@ -464,5 +489,5 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
         model=personalized, identity_model=identity_model, identity=identity,
         expressions=np.stack([s.expression for s in states]),
         poses=[s.pose for s in states], offsets=offsets, fits=fits, timings=timings,
-        options=opts, history=fitter.history + fitter2.history, warnings=warnings,
-        neutral=neutral_k)
+        options=opts, history=fitter.history + refinement_history + fitter2.history,
+        warnings=warnings, neutral=neutral_k)

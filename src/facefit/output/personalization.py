@@ -89,6 +89,7 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
         # as run: pass 1 may have been repeated (guided by automatic landmarks, or for
         # re-aligned scans)
         "iterations": {"pass1": sum(r["pass"].startswith("pass 1") for r in result.history),
+                       "refinement": sum(r["pass"] == "refinement" for r in result.history),
                        "pass2": sum(r["pass"] == "pass 2" for r in result.history)},
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "options": {k: list(v) if isinstance(v, tuple) else v

@@ -21,7 +21,7 @@ from facefit.cli.personalize import run_personalization
 
 #: ``--quick``: enough iterations for the personalised fit to beat the generic one on every
 #: example scan, in about half the time of the defaults.
-DEMO_QUICK_OPTIONS = {"pass1_iterations": 5, "pass2_iterations": 3}
+DEMO_QUICK_OPTIONS = {"pass1_iterations": 5, "refinement_iterations": 5, "pass2_iterations": 3}
 
 
 def _example_scans() -> tuple[Path, list[Path], list[Path]]:
@@ -66,7 +66,9 @@ def demo_command(
                         started=started, **(DEMO_QUICK_OPTIONS if quick else {}))
     out.print(
         "\nWhat happened: pass 1 fitted one identity for the person and an expression and "
-        "pose per scan (units detected per file); pass 2 added per-vertex offsets shared by "
+        "pose per scan (units detected per file), then refined that identity beside a smooth "
+        "stand-in for the person's detail, so that it does not bend to imitate it; pass 2 "
+        "added per-vertex offsets shared by "
         "all scans on the subdivided model, capturing detail the generic model cannot.\n"
         f"Open {escape(str(output / 'report.html'))} for an interactive 3D view of the fits "
         "over the scans and error heat maps (generic vs personalised). The fits/*.ply "

@@ -221,7 +221,8 @@ class PersonalizationResult:
         The personalised model: mean ``S + U*``, same bases, identity ``θ`` stored as its
         default identity. Save it with ``result.model.save(path)``.
     identity_model : FaceModel
-        The pass-1 identity fit without ``U*`` (the generic model with ``θ₁`` as default).
+        The identity fit of pass 1 and the refinement, without ``U*`` (the generic model
+        with that ``θ`` as default).
     identity : (n_id,)
         ``θ`` of pass 2.
     expressions : (K, n_ex)

@@ -3,7 +3,7 @@
 ``OUT/`` holds:
 
 - ``personalized.npz``: the personalised model (native format, ``load_model``-able);
-- ``identity.npz``: the pass-1 identity fit without ``U*``;
+- ``identity.npz``: the identity fit (pass 1 and the identity refinement) without ``U*``;
 - ``fits/<scan stem>.generic.ply`` and ``fits/<scan stem>.personalized.ply``: the fitted
   meshes of both passes in **that scan's own frame and units**, to overlay on the scan;
 - ``report.json``: per scan, scan→fit and fit→scan distances (RMS/median/p95, mm) of both

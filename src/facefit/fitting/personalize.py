@@ -52,6 +52,7 @@ from facefit.fitting.initialization import (
     realign_stragglers,
 )
 from facefit.fitting.inputs import (
+    as_scan,
     full_landmarks,
     landmark_pairs,
     neutral_index,
@@ -338,6 +339,9 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
                                 f"give one per scan (None where a scan has none)")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    # the files are read and cleaned on every core; their indices are built here (libigl's
+    # trees do not pickle)
+    scans = fork_map(lambda source: as_scan(source, units), scans, jobs=jobs)
     inputs = [read_scan_input(source, None if landmarks is None else landmarks[k], model,
                               units=units, position=k) for k, source in enumerate(scans)]
     neutral_k = neutral_index(neutral, [i.scan for i in inputs], [i.name for i in inputs])

@@ -9,7 +9,7 @@ minimising
 in two passes: (1) over ``θ, ψ_1..ψ_K`` and the poses with ``U* = 0``, then refined
 jointly with a smooth ``U*`` that takes the person's bumps and dents (and is dropped), so
 the identity does not slide the features along the surface to imitate them; (2) over
-``ψ_1..ψ_K``, ``U*`` and the poses with the pass-1 ``θ`` (``pass2_identity`` frees it), on
+``ψ_1..ψ_K``, ``U*`` and the poses with that refined ``θ`` (``pass2_identity`` frees it), on
 a subdivided model so ``U*`` can hold detail finer than the model mesh. Each outer
 iteration refreshes the correspondences (model to scan as point-to-plane rows, plus the
 scan-to-model pull that closes gaps the model has, such as parted lips, and the landmark
@@ -341,7 +341,8 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     t0 = time.perf_counter()
     # the files are read and cleaned on every core; their indices are built here (libigl's
     # trees do not pickle)
-    scans = fork_map(lambda source: as_scan(source, units), scans, jobs=jobs)
+    if not all(isinstance(source, Scan) for source in scans):
+        scans = fork_map(lambda source: as_scan(source, units), scans, jobs=jobs)
     inputs = [read_scan_input(source, None if landmarks is None else landmarks[k], model,
                               units=units, position=k) for k, source in enumerate(scans)]
     neutral_k = neutral_index(neutral, [i.scan for i in inputs], [i.name for i in inputs])

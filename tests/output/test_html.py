@@ -193,6 +193,18 @@ def test_error_heatmap_layout_colours_and_no_data():
     assert (pixels[0, 0] == 255).all()
 
 
+def test_error_heatmap_labels_its_colour_bar_as_asked():
+    v, f = sphere()
+    errors = np.zeros(len(v))
+    pictures = [np.asarray(Image.open(io.BytesIO(error_heatmap(
+        v, f, errors, vmax_mm=1.0, title="t", size=100, views=("front",), **kwargs).png)))
+        for kwargs in ({}, {"label": "distance from the true vertex (mm)"})]
+    # the same view, a differently lettered bar
+    assert pictures[0].shape == pictures[1].shape
+    np.testing.assert_array_equal(pictures[0][:, :100], pictures[1][:, :100])
+    assert (pictures[0][:, 108:] != pictures[1][:, 108:]).any()
+
+
 def test_error_heatmap_views_share_one_scale():
     v, f = sphere()
     v = v * [1.0, 1.0, 0.5]  # flat in depth: the side views are half as wide as the front

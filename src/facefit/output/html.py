@@ -99,7 +99,8 @@ class ReportSection:
 def error_heatmap(vertices: np.ndarray, faces: np.ndarray, errors: np.ndarray, *,
                   vmax_mm: float, title: str,
                   views: Sequence[str | tuple[float, float]] = ("front", "left", "right"),
-                  cmap: str = "YlOrRd", size: int = 360) -> ReportImage:
+                  cmap: str = "YlOrRd", size: int = 360,
+                  label: str = ERROR_LABEL) -> ReportImage:
     """Render a fitted mesh coloured by per-vertex error, in several views, with a colour bar.
 
     All views share one scale (pixels per mm), so sizes compare across views.
@@ -124,12 +125,13 @@ def error_heatmap(vertices: np.ndarray, faces: np.ndarray, errors: np.ndarray, *
         Matplotlib colormap name.
     size : int
         Width and height of each view in pixels.
+    label : str
+        The colour bar's label.
 
     Returns
     -------
     ReportImage
-        One picture: the views side by side and a colour bar labelled
-        "distance to scan (mm)".
+        One picture: the views side by side and a colour bar labelled ``label``.
     """
     if not (isinstance(vmax_mm, numbers.Real) and math.isfinite(vmax_mm) and vmax_mm > 0):
         raise InvalidInputError(f"vmax_mm must be a positive number, got {vmax_mm!r}")
@@ -149,7 +151,7 @@ def error_heatmap(vertices: np.ndarray, faces: np.ndarray, errors: np.ndarray, *
         for c in cameras  # a few views
     ]
     has_nan = bool(np.isnan(errors).any())
-    bar = colorbar(0.0, float(vmax_mm), cmap=cmap, label=ERROR_LABEL, height=size,
+    bar = colorbar(0.0, float(vmax_mm), cmap=cmap, label=label, height=size,
                    extend="max", nan_label="no data" if has_nan else None)
     return ReportImage(caption=title, png=png_bytes(hstack_images([*pictures, bar])))
 

@@ -50,6 +50,24 @@ def test_a_worker_error_is_raised_here_with_its_file_and_problem():
     assert (caught.value.path, caught.value.problem) == ("scan2.ply", "truncated")
 
 
+def test_a_worker_error_lets_the_other_workers_finish_their_tasks(tmp_path):
+    # Terminating the workers on a task's error could hang the executor's shutdown for good
+    # (1 run in 8 of a personalisation with an empty scan among good ones); they are left to
+    # finish what they are doing instead. Item 1 is still running when item 0 fails.
+    import time
+
+    def work(i):
+        if i == 0:
+            raise FileFormatError("scan0.ply", "empty")
+        time.sleep(0.3)
+        (tmp_path / f"done{i}").touch()
+        return i
+
+    with pytest.raises(FileFormatError, match=r"scan0\.ply"):
+        fork_map(work, range(2), jobs=2)
+    assert (tmp_path / "done1").exists()
+
+
 def test_worker_log_records_reach_this_process(caplog):
     logger = logging.getLogger("facefit.test_parallel")
 

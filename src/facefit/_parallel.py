@@ -190,8 +190,11 @@ class ForkedPool:
                 self.close()
                 log.warning("a worker process died; running the remaining %d tasks here",
                             len(payloads) - len(results))
-            except BaseException:
-                self.close()
+            except BaseException as exc:
+                # a task's error leaves the workers sound: let them finish their current
+                # tasks (terminating a worker while the executor talks to it can hang its
+                # shutdown for good); Ctrl-C stops them at once
+                self.close(terminate=not isinstance(exc, Exception))
                 raise
         for payload in payloads[len(results):]:
             results.append(self.func(payload))
@@ -199,21 +202,23 @@ class ForkedPool:
                 done(len(results))
         return results
 
-    def close(self) -> None:
-        """Stop the workers now (those busy with a task too, which ignore Ctrl-C)."""
+    def close(self, *, terminate: bool = False) -> None:
+        """Stop the workers once their current tasks end (queued ones are cancelled), or
+        with ``terminate`` at once, those busy with a task too (they ignore Ctrl-C)."""
         executor, self._executor = self._executor, None
         if executor is None:
             return
-        for process in list((getattr(executor, "_processes", None) or {}).values()):
-            if process.is_alive():
-                process.terminate()
+        if terminate:
+            for process in list((getattr(executor, "_processes", None) or {}).values()):
+                if process.is_alive():
+                    process.terminate()
         executor.shutdown(wait=True, cancel_futures=True)
 
     def __enter__(self) -> ForkedPool:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        self.close(terminate=exc_type is not None and not issubclass(exc_type, Exception))
 
 
 def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = None,

@@ -68,6 +68,45 @@ def test_a_worker_error_lets_the_other_workers_finish_their_tasks(tmp_path):
     assert (tmp_path / "done1").exists()
 
 
+def test_the_parent_works_meanwhile_while_the_workers_run(tmp_path):
+    # The workers wait for a file that only the parent's own work writes: the two overlap.
+    import time
+
+    def work(i):
+        for _ in range(200):
+            if (tmp_path / "parent").exists():
+                return os.getpid(), i
+            time.sleep(0.01)
+        raise TimeoutError("the parent's work did not run while the workers ran")
+
+    calls = []
+
+    def meanwhile():
+        calls.append(os.getpid())
+        (tmp_path / "parent").touch()
+
+    results = fork_map(work, range(3), jobs=2, meanwhile=meanwhile)
+    assert calls == [PARENT]
+    assert [i for _, i in results] == [0, 1, 2]
+    assert PARENT not in {pid for pid, _ in results}
+
+
+def test_the_parent_works_meanwhile_once_when_all_runs_here():
+    order = []
+    fork_map(order.append, [0, 1], jobs=1, meanwhile=lambda: order.append("parent"))
+    assert order == ["parent", 0, 1]
+    fork_map(order.append, [], jobs=2, meanwhile=lambda: order.append("again"))
+    assert order[-1] == "again"
+
+
+def test_an_error_of_the_parents_own_work_is_raised(tmp_path):
+    def meanwhile():
+        raise FileFormatError("scan1.ply", "unreadable")
+
+    with pytest.raises(FileFormatError, match=r"scan1\.ply"):
+        fork_map(lambda i: i, range(2), jobs=2, meanwhile=meanwhile)
+
+
 def test_worker_log_records_reach_this_process(caplog):
     logger = logging.getLogger("facefit.test_parallel")
 

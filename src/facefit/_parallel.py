@@ -167,18 +167,25 @@ class ForkedPool:
             finally:
                 del _FUNCS[self._token]
 
-    def map(self, payloads: Sequence, *, done: Callable[[int], None] | None = None) -> list:
+    def map(self, payloads: Sequence, *, done: Callable[[int], None] | None = None,
+            meanwhile: Callable[[], object] | None = None) -> list:
         """``[func(p) for p in payloads]``, in the workers, results in order.
 
         A worker's exception is raised here (the first one in payload order). A worker
         that dies (killed, out of memory) makes this and every later call run here, with a
         warning. ``done(n)`` is called after each finished payload, ``n`` so far.
+        ``meanwhile()`` is called once, here, once the payloads are handed out (before
+        they run when they run here): this process's own work, done while the workers do
+        theirs; it may set up what they must not inherit (they were forked before).
         """
         payloads = list(payloads)
         results: list = []
         if self._executor is not None:
             try:
                 futures = [self._executor.submit(_run, self._token, p) for p in payloads]
+                if meanwhile:
+                    meanwhile, parent_work = None, meanwhile
+                    parent_work()
                 for future in futures:
                     result, records = future.result()
                     for record in records:
@@ -196,6 +203,8 @@ class ForkedPool:
                 # shutdown for good); Ctrl-C stops them at once
                 self.close(terminate=not isinstance(exc, Exception))
                 raise
+        if meanwhile:
+            meanwhile()
         for payload in payloads[len(results):]:
             results.append(self.func(payload))
             if done:
@@ -222,7 +231,8 @@ class ForkedPool:
 
 
 def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = None,
-             done: Callable[[int], None] | None = None) -> list[R]:
+             done: Callable[[int], None] | None = None,
+             meanwhile: Callable[[], object] | None = None) -> list[R]:
     """``[func(item) for item in items]``, spread over forked worker processes.
 
     Runs in this process when one job suffices (``jobs`` 1, one item, one core), off
@@ -242,6 +252,8 @@ def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = N
         Worker processes; default one per available core (see :func:`resolve_jobs`).
     done : callable, optional
         ``done(n)`` after each finished item, ``n`` items finished so far (for progress).
+    meanwhile : callable, optional
+        Called once in this process while the workers run (see :meth:`ForkedPool.map`).
 
     Returns
     -------
@@ -250,4 +262,4 @@ def fork_map(func: Callable[[T], R], items: Sequence[T], *, jobs: int | None = N
     """
     items = list(items)
     with ForkedPool(lambda i: func(items[i]), jobs, tasks=len(items)) as pool:
-        return pool.map(range(len(items)), done=done)
+        return pool.map(range(len(items)), done=done, meanwhile=meanwhile)

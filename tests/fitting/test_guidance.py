@@ -135,3 +135,23 @@ def test_a_broken_mediapipe_costs_the_check_not_the_fit(model, monkeypatch, capl
     assert len(calls) == 1
     assert "MediaPipe failed (RuntimeError: could not create the graph)" in caplog.text
     assert automatic_landmark_detector(model, False) is None
+
+
+def test_a_mediapipe_that_cannot_load_turns_the_detector_off(model, monkeypatch, caplog):
+    pytest.importorskip("mediapipe")
+    import facefit.video.scan_landmarks as scan_landmarks
+    from facefit.fitting.guidance import automatic_landmark_detector
+
+    def broken():
+        raise OSError("libGLESv2.so.2: cannot open shared object file")
+
+    detections = []
+    monkeypatch.setattr(scan_landmarks, "load_landmarker", broken)
+    monkeypatch.setattr(scan_landmarks, "detect_scan_landmarks",
+                        lambda *args: detections.append(args))
+    detect = automatic_landmark_detector(model, True)
+    with caplog.at_level("WARNING", logger="facefit"):
+        detect.prepare()                            # loading ahead fails: said once
+        assert detect(None, POSE) is None           # and no detection is tried
+    assert detections == []
+    assert "MediaPipe failed (OSError: libGLESv2" in caplog.text

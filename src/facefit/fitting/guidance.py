@@ -42,18 +42,52 @@ log = logging.getLogger(__name__)
 MAX_LIP_RESIDUAL_MM = 8.0
 
 
+class AutomaticLandmarkDetector:
+    """:func:`facefit.video.scan_landmarks.detect_scan_landmarks` for one model, called as
+    ``detector(scan, pose)`` (``ScanLandmarks`` or None).
+
+    MediaPipe is an optional helper: one that cannot start (a broken install, no GL or
+    protobuf it needs) costs the check, never the fit: the first failure is logged and
+    turns the detector off. Make it with :func:`automatic_landmark_detector`.
+    """
+
+    def __init__(self, model: FaceModel) -> None:
+        self.model = model
+        self.failed = False
+
+    def prepare(self) -> None:
+        """Load MediaPipe in this process now (about 1.5 s: its import and its models),
+        e.g. while worker processes do other work; never in a forked worker (see
+        :mod:`facefit.video.scan_landmarks`)."""
+        from facefit.video.scan_landmarks import load_landmarker
+
+        self._guarded(load_landmarker)
+
+    def __call__(self, scan: Scan, pose: Similarity) -> ScanLandmarks | None:
+        from facefit.video.scan_landmarks import detect_scan_landmarks
+
+        return self._guarded(detect_scan_landmarks, self.model, scan, pose)
+
+    def _guarded(self, func, *args):
+        if self.failed:
+            return None
+        try:
+            return func(*args)
+        except Exception as exc:   # any failure of the optional detector
+            self.failed = True
+            log.warning("automatic landmarks are off: MediaPipe failed (%s: %s)",
+                        type(exc).__name__, exc)
+            return None
+
+
 def automatic_landmark_detector(model: FaceModel, wanted: bool
-                                ) -> Callable[[Scan, Similarity], ScanLandmarks | None] | None:
-    """:func:`facefit.video.scan_landmarks.detect_scan_landmarks` for ``model``, or ``None``
-    when not ``wanted``, when MediaPipe is not installed or when the model has no mapping of
-    its points (both said in the log)."""
+                                ) -> AutomaticLandmarkDetector | None:
+    """The :class:`AutomaticLandmarkDetector` of ``model``, or ``None`` when not
+    ``wanted``, when MediaPipe is not installed or when the model has no mapping of its
+    points (both said in the log)."""
     if not wanted:
         return None
-    from facefit.video.scan_landmarks import (
-        detect_scan_landmarks,
-        mediapipe_available,
-        scan_correspondence,
-    )
+    from facefit.video.scan_landmarks import mediapipe_available, scan_correspondence
 
     if not mediapipe_available():
         log.info("scans without landmarks are fitted without automatic landmarks: they need "
@@ -64,22 +98,7 @@ def automatic_landmark_detector(model: FaceModel, wanted: bool
     except FacefitError as exc:
         log.info("no automatic landmarks: %s", exc)
         return None
-    failed: list[str] = []
-
-    def detect(scan: Scan, pose: Similarity) -> ScanLandmarks | None:
-        # an optional helper: a MediaPipe that cannot start (a broken install, no GL or
-        # protobuf it needs) costs the check, never the fit
-        if failed:
-            return None
-        try:
-            return detect_scan_landmarks(model, scan, pose)
-        except Exception as exc:   # any failure of the optional detector
-            failed.append(str(exc))
-            log.warning("automatic landmarks are off: MediaPipe failed (%s: %s)",
-                        type(exc).__name__, exc)
-            return None
-
-    return detect
+    return AutomaticLandmarkDetector(model)
 
 
 def automatic_landmark_metrics(model: FaceModel, instance: np.ndarray, pose: Similarity,

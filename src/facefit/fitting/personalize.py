@@ -357,13 +357,14 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
             progress("align", len(inputs) - len(unmarked) + n, len(inputs))
 
     aligned(0)
-    # each scan's search is independent and mostly libigl queries, which hold the GIL
-    searched = iter(fork_map(lambda item: judged_start(FrameFitter(model, settings), item),
-                             unmarked, jobs=jobs, done=aligned))
-    doubtful: dict[int, str] = {}   # scan → the warning its alignment earned
-    # MediaPipe runs here, never in a forked worker: a process forked from one that has
-    # run it crashes when it runs it again (glibc: "unaligned tcache chunk")
+    # each scan's search is independent and mostly libigl queries, which hold the GIL;
+    # MediaPipe loads here meanwhile, never in a forked worker: a process forked from one
+    # that has run it crashes when it runs it again (glibc: "unaligned tcache chunk")
     detect = automatic_landmark_detector(model, opts.auto_landmarks and bool(unmarked))
+    searched = iter(fork_map(lambda item: judged_start(FrameFitter(model, settings), item),
+                             unmarked, jobs=jobs, done=aligned,
+                             meanwhile=detect.prepare if detect else None))
+    doubtful: dict[int, str] = {}   # scan → the warning its alignment earned
     states = []
     for k, item in enumerate(inputs):
         state = ScanState(item.name, item.scan, item.index, None, None, None, None,

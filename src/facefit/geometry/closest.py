@@ -220,6 +220,7 @@ class ClosestPoints:
                                     f"vertices, got {v.shape}")
         if not np.all(np.isfinite(v)):
             raise InvalidInputError("vertices contain NaN or inf")
+        self._surface_vertex_ids  # noqa: B018 (computed once, then shared by the copies)
         out = copy.copy(self)
         out.vertices = v
         out.__dict__.pop("kdtree", None)

@@ -7,6 +7,7 @@ import io
 import logging
 from collections.abc import Sequence
 from os import PathLike
+from pathlib import Path
 
 import numpy as np
 
@@ -52,40 +53,86 @@ def colorbar(vmin: float, vmax: float, *, cmap: str = "magma", label: str = "",
     if extend not in ("neither", "min", "max", "both"):
         raise InvalidInputError(f"extend must be neither/min/max/both, got {extend!r}")
     swatch = tuple(float(c) for c in _color(nan_color, "nan_color"))
-    # A report draws the same few strips many times (one per heat map, 0.13 s each).
+    # A report draws the same few strips many times (one per heat map).
     return _colorbar(float(vmin), float(vmax), cmap, label, height, width, extend, nan_label,
                      swatch).copy()
+
+
+def _rgb(colour) -> tuple[int, ...]:
+    """Pillow's ``(r, g, b)`` in 0–255 of a colour with components in [0, 1]."""
+    return tuple(np.rint(np.asarray(colour, dtype=np.float64)[:3] * 255).astype(int).tolist())
+
+
+def _font(size: int):
+    """matplotlib's DejaVu Sans at ``size`` pixels (Pillow's own font if it is missing)."""
+    import matplotlib
+    from PIL import ImageFont
+
+    path = Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"
+    try:
+        return ImageFont.truetype(str(path), size)
+    except OSError:
+        return ImageFont.load_default(size=size)
 
 
 @functools.lru_cache(maxsize=32)
 def _colorbar(vmin: float, vmax: float, cmap, label: str, height: int, width: int,
               extend: str, nan_label: str | None, nan_color: tuple[float, ...]) -> np.ndarray:
-    """:func:`colorbar` on checked arguments (read-only result: callers get copies)."""
-    # Imported here: matplotlib's text machinery is only needed for this strip.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize
-    from matplotlib.figure import Figure
+    """:func:`colorbar` on checked arguments (read-only result: callers get copies).
 
-    dpi = 100
-    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor="white")
-    FigureCanvasAgg(fig)
-    bottom = 0.06 + (0.07 if nan_label else 0.0)
-    ax = fig.add_axes((0.1, bottom, 0.2, 0.94 - bottom - 0.03))
-    mappable = ScalarMappable(norm=Normalize(vmin, vmax), cmap=_colormap(cmap))
-    bar = fig.colorbar(mappable, cax=ax, extend=extend)
-    bar.ax.tick_params(labelsize=8)
+    Drawn with Pillow: matplotlib's figure machinery would take about 1 s to load, in every
+    process that draws one (a report's forked workers); its tick locator is kept.
+    """
+    from matplotlib.ticker import MaxNLocator
+    from PIL import Image, ImageDraw
+
+    colours = _colormap(cmap)
+    font = _font(max(8, round(height / 36)))
+    left, right = round(0.1 * width), round(0.3 * width)
+    top = round(0.03 * height)
+    bottom = round((1.0 - 0.06 - (0.07 if nan_label else 0.0)) * height)
+    tip = max(3, (right - left) // 2)           # an extended end's triangle
+    y0 = top + (tip if extend in ("max", "both") else 0)
+    y1 = bottom - (tip if extend in ("min", "both") else 0)
+    # the body, top row = vmax, one colour per row sampled at the row's centre
+    t = (y1 - np.arange(y0, y1) - 0.5) / (y1 - y0)
+    pixels = np.full((height, width, 3), 255, dtype=np.uint8)
+    pixels[y0:y1, left:right] = np.rint(colours(t)[:, None, :3] * 255).astype(np.uint8)
+    image = Image.fromarray(pixels)
+    draw = ImageDraw.Draw(image)
+    ends = []
+    if extend in ("max", "both"):
+        ends.append(([(left, y0), (right - 1, y0), ((left + right - 1) / 2, top)], 1.0))
+    if extend in ("min", "both"):
+        ends.append(([(left, y1), (right - 1, y1), ((left + right - 1) / 2, bottom)], 0.0))
+    for corners, end in ends:
+        draw.polygon(corners, fill=_rgb(colours(end)[:3]),
+                     outline="black")
+    draw.rectangle((left, y0, right - 1, y1 - 1), outline="black")
+    ticks = [v for v in MaxNLocator(nbins=6).tick_values(vmin, vmax)
+             if vmin - 1e-9 * (vmax - vmin) <= v <= vmax + 1e-9 * (vmax - vmin)]
+    text_right = right + 4
+    for value in ticks:
+        y = y1 - 0.5 - (value - vmin) / (vmax - vmin) * (y1 - y0 - 1)
+        draw.line((right, y, right + 3, y), fill="black")
+        text = f"{value:g}"
+        draw.text((right + 5, y), text, fill="black", font=font, anchor="lm")
+        text_right = max(text_right, right + 5 + draw.textlength(text, font=font))
     if label:
-        bar.set_label(label, fontsize=9)
+        size = (round(draw.textlength(label, font=font)) + 2, font.size + 4)
+        strip = Image.new("RGB", size, "white")
+        ImageDraw.Draw(strip).text((1, size[1] / 2), label, fill="black", font=font,
+                                   anchor="lm")
+        strip = strip.rotate(90, expand=True)
+        x = min(round(text_right) + 4, width - strip.width)
+        image.paste(strip, (x, max(0, round((y0 + y1 - strip.height) / 2))))
     if nan_label:
-        swatch = fig.add_axes((0.1, 0.025, 0.2, 0.04))
-        swatch.set_facecolor(nan_color)
-        swatch.set_xticks([])
-        swatch.set_yticks([])
-        fig.text(0.34, 0.045, nan_label, fontsize=8, va="center")
-    fig.canvas.draw()
-    rgba = np.asarray(fig.canvas.buffer_rgba())
-    strip = np.ascontiguousarray(rgba[:height, :width, :3])
+        swatch_top = round((1.0 - 0.065) * height)
+        draw.rectangle((left, swatch_top, right - 1, swatch_top + round(0.04 * height)),
+                       fill=_rgb(nan_color), outline="black")
+        draw.text((right + 5, swatch_top + 0.02 * height), nan_label, fill="black",
+                  font=font, anchor="lm")
+    strip = np.ascontiguousarray(np.asarray(image))
     strip.flags.writeable = False
     return strip
 

@@ -128,6 +128,12 @@ def _landmarker(pid: int):
     return FaceLandmarker(min_detection_confidence=0.3)
 
 
+def load_landmarker() -> None:
+    """Load this process's MediaPipe landmarker now instead of at the first detection
+    (about 1.5 s: MediaPipe's import and its models)."""
+    _landmarker(os.getpid())
+
+
 def lift_pixels(rendering, xy: np.ndarray) -> np.ndarray:
     """Scene points ``(P, 3)`` under pixel positions ``xy (P, 2)`` of a rendering; NaN rows
     where the neighbourhood is not all on the surface or spans a depth step."""

@@ -11,7 +11,11 @@ from _synthetic import clutter, stray_points
 from scipy.spatial.transform import Rotation
 
 from facefit.fitting.frame_fit import FrameResult, FrameSettings
-from facefit.fitting.initialization import doubtful_alignment_warning, judged_automatic_pose
+from facefit.fitting.initialization import (
+    doubtful_alignment_warning,
+    judged_automatic_pose,
+    realign_stragglers,
+)
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.mesh import face_normals
 from facefit.geometry.scan import Scan, load_scan
@@ -71,6 +75,47 @@ def test_a_scan_seen_by_one_camera_is_searched_again_with_the_face_alone(shared_
     error = np.linalg.norm(pose.apply(model.mean[face]) - true_pose.apply(model.mean[face]),
                            axis=1)
     assert np.median(error) < 8.0, np.median(error)
+
+
+def _one_camera_scan(person, name: str, degrees: float) -> Scan:
+    """What a camera ``degrees`` to the subject's left sees of a bench scan."""
+    mesh = load_scan(person / f"{name}.ply")
+    angle = np.radians(degrees)
+    look = np.array(json.loads((person / f"{name}.json").read_text())["rotation"]) \
+        @ [np.sin(angle), 0.0, np.cos(angle)]
+    faces = mesh.faces[face_normals(mesh.vertices, mesh.faces) @ look > 0.3]
+    return Scan.from_arrays(mesh.vertices, faces, units="mm")
+
+
+def test_a_straggler_is_realigned_from_the_other_scans_poses(shared_data):
+    # dperson021_0's open and neutral scans as a camera 50° to the left sees them. The open
+    # one's own search turns the face by 35° (the mean face 48 mm from the person's): its
+    # re-alignment had only that search, and ended as far off. Started also from the neutral
+    # scan's pose, moved by the difference of the scans' centroids, it is right.
+    person = shared_data / "bench_default" / "dperson021_0"
+    model = load_model("default")
+    states = []
+    for name, median in (("neutral", 0.8), ("open", 2.9)):
+        scan = _one_camera_scan(person, name, 50.0)
+        truth = np.load(person / f"{name}.truth.npz")
+        face = truth["face"]
+        states.append(types.SimpleNamespace(
+            name=name, scan=scan, index=ClosestPoints.from_scan(scan), landmarks=None,
+            pose=umeyama(model.mean[face], truth["vertices"][face], with_scale=False),
+            expression=model.expression_vector(), scale_bounds=None,
+            last=types.SimpleNamespace(distance=np.full(model.n_vertices, median)),
+            true_pose=umeyama(model.mean[face], truth["vertices"][face], with_scale=False)))
+    neutral, straggler = states
+    straggler.pose = Similarity(1.0, Rotation.from_euler("y", 35, degrees=True).as_matrix(),
+                                np.zeros(3)).compose(straggler.true_pose)   # misaligned
+    candidates = np.ones(model.n_vertices, dtype=bool)
+    assert realign_stragglers(model, states, model.identity_vector(), candidates,
+                              FrameSettings(), scale_freedom=1.2)
+    face = np.load(person / "open.truth.npz")["face"]
+    error = np.linalg.norm(straggler.pose.apply(model.mean[face])
+                           - straggler.true_pose.apply(model.mean[face]), axis=1)
+    assert np.median(error) < 8.0, np.median(error)
+    assert neutral.pose is not straggler.pose
 
 
 def test_a_doubtful_alignment_is_reported_naming_the_scan():

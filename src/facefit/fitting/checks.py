@@ -37,8 +37,9 @@ MAX_LANDMARK_OFF_SCAN_MM = 10.0
 
 #: Fewest model face vertices (as a fraction of the unmasked ones) that must find the scan
 #: at the end of pass 1, and the largest median distance (mm) of those that do. Bench and
-#: example faces end pass 1 at 80–90 % and 0.1–0.4 mm, a 300 mm slab at 26 % and 2.4 mm.
-MIN_OVERLAP = 0.5
+#: example faces end pass 1 at 80–90 % and 0.1–0.4 mm, what one camera 50° to the side
+#: sees of them at 48–57 % and 0.1–0.2 mm, a 300 mm slab at 26 % and 2.4 mm.
+MIN_OVERLAP = 0.4
 MAX_PASS1_MEDIAN_MM = 2.0
 
 #: A face fitted to a face stays within this RMS distance (mm) of the model's mean face,

@@ -137,6 +137,33 @@ def test_small_piece_inside_is_kept():
     assert len(scan.faces) == len(f) + len(eye.faces)
 
 
+def test_small_pieces_of_a_face_beside_a_larger_table_are_kept():
+    # What one camera sees of a face falls apart into a main piece and bits (an ear, the
+    # far cheek); beside a table larger than the head they were judged against the table's
+    # box, which is flat, and dropped (a one-camera scan beside a floor lost 5 of its 7
+    # pieces and its alignment, 38 mm off). They sit inside the head piece's box: kept.
+    mesh = head_mesh()
+    v, f = mesh.vertices, mesh.faces
+    bit = trimesh.creation.icosphere(subdivisions=1, radius=6.0)     # 80 triangles
+    bv = bit.vertices + np.array([40.0, -20.0, 40.0])
+    n = 40
+    g = np.linspace(-300.0, 300.0, n)
+    x, z = np.meshgrid(g, g)
+    floor = np.c_[x.ravel(), np.full(x.size, -150.0), z.ravel()]
+    idx = np.arange(n * n).reshape(n, n)
+    quads = np.c_[idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(),
+                  idx[1:, 1:].ravel()]
+    floor_faces = np.r_[quads[:, [0, 1, 2]], quads[:, [1, 3, 2]]]
+    vertices = np.vstack([v, bv, floor])
+    faces = np.vstack([f, bit.faces + len(v), floor_faces + len(v) + len(bv)])
+    scan = Scan.from_arrays(vertices, faces, units="mm")
+    assert len(scan.faces) == len(faces)
+    # the same bit far from the head is a speck
+    lifted = bv + np.array([0.0, 400.0, 0.0])
+    far = Scan.from_arrays(np.vstack([v, lifted, floor]), faces, units="mm")
+    assert len(far.faces) == len(faces) - len(bit.faces)
+
+
 @pytest.mark.parametrize(
     ("content", "message"),
     [

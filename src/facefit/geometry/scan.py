@@ -55,7 +55,7 @@ TYPICAL_EXTENT_MM = 220.0
 MAX_ABS_COORDINATE = 1e7
 #: A connected piece is kept when it has at least this fraction of the largest piece's area.
 KEEP_COMPONENT_FRACTION = 0.1
-#: ... or at least this fraction when it lies inside the largest piece's bounding box.
+#: ... or of the largest piece's area when it lies inside the box of a piece kept so.
 KEEP_INSIDE_FRACTION = 5e-4
 #: ... or at least this many triangles, whatever its area: a face beside a backdrop or a
 #: table many times its size is no speck (a face at 5 mm edges has ~2,500 triangles).
@@ -412,19 +412,19 @@ def _keep_main_components(
     used[f.reshape(-1)] = True
     area = triangle_areas(v, f)
     comp_area = np.bincount(labels[f[:, 0]], weights=area, minlength=n_comp)
-    main = int(np.argmax(comp_area))
-    lo, hi = v[labels == main].min(0), v[labels == main].max(0)
-    comp_centre = np.stack(
-        [np.bincount(labels, weights=v[:, k], minlength=n_comp) for k in range(3)], 1
-    ) / np.maximum(np.bincount(labels, minlength=n_comp), 1)[:, None]
-    inside = np.all((comp_centre >= lo) & (comp_centre <= hi), axis=1)
-    # Large pieces are kept anywhere (e.g. a separately meshed torso); small ones only when
-    # they sit inside the main piece's box (eyeballs, teeth) and are not scanner specks;
-    # a finely meshed piece is never a speck.
     comp_triangles = np.bincount(labels[f[:, 0]], minlength=n_comp)
-    keep_comp = (comp_area >= KEEP_COMPONENT_FRACTION * comp_area.max()) | (
-        inside & (comp_area >= KEEP_INSIDE_FRACTION * comp_area.max())
-    ) | (comp_triangles >= KEEP_COMPONENT_TRIANGLES)
+    # Large or finely meshed pieces are kept anywhere (e.g. a separately meshed torso);
+    # small ones only inside a large piece's box (eyeballs, teeth; the bits of a face one
+    # camera sees beside a table larger than the head, whose own box is flat), no specks.
+    large = (comp_area >= KEEP_COMPONENT_FRACTION * comp_area.max()) | (
+        comp_triangles >= KEEP_COMPONENT_TRIANGLES)
+    comp_centre = np.stack([np.bincount(labels, weights=v[:, k], minlength=n_comp)
+                            for k in range(3)], 1) / np.maximum(np.bincount(labels), 1)[:, None]
+    inside = np.zeros(n_comp, dtype=bool)
+    for piece in np.flatnonzero(large):  # a few pieces
+        lo, hi = v[labels == piece].min(0), v[labels == piece].max(0)
+        inside |= np.all((comp_centre >= lo) & (comp_centre <= hi), axis=1)
+    keep_comp = large | (inside & (comp_area >= KEEP_INSIDE_FRACTION * comp_area.max()))
     keep_v = used & keep_comp[labels]
     n_unused = int((~used).sum())
     dropped_comp = int(np.count_nonzero((comp_area > 0) & ~keep_comp))

@@ -126,3 +126,17 @@ def test_a_doubtful_alignment_is_reported_naming_the_scan():
     assert "scores 4.3" in warning and "62% of the face" in warning
     assert doubtful_alignment_warning("ok.ply", FrameResult(pose, np.zeros(2), 0.9, 0.8)) \
         is None   # 1.4: a bench scan's right pose
+
+
+def test_a_partial_right_match_outranks_a_slid_face_and_both_stay_doubtful():
+    # Measured on what one camera 50–70° to the side sees of dperson021_0: the right pose
+    # matches 38–50 % of the face at 0.7–1.0 mm; the face turned 35–42° slides over the scan
+    # and matches 60–65 % at 1.6–1.7 mm. Divided by the matched fraction squared, the slid
+    # face ranked first (4.3 against 4.8 here); by the fraction, the right one does.
+    pose = Similarity(1.0, np.eye(3), np.zeros(3))
+    right = FrameResult(pose, np.zeros(2), 0.7, 0.38)
+    slid = FrameResult(pose, np.zeros(2), 1.65, 0.62)
+    assert right.score < slid.score
+    assert right.doubt > slid.doubt     # and neither is a close match of the whole face
+    assert doubtful_alignment_warning("right.ply", right) is not None
+    assert doubtful_alignment_warning("slid.ply", slid) is not None

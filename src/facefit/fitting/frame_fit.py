@@ -95,7 +95,22 @@ class FrameResult:
 
     @property
     def score(self) -> float:
-        """Lower is better: the median distance, inflated where little of the face matched."""
+        """Lower is better (ranks starts): the median distance (mm) over the matched
+        fraction of the face.
+
+        Divided by the fraction, not by its square (:attr:`doubt`): what one camera sees
+        of a face matches half of it, and the square preferred a pose turned 35–42° that
+        slid the face over the scan (1.6–1.7 mm on 60–65 %) to the right one (0.7–1.0 mm
+        on 38–50 %).
+        """
+        return self.median / max(self.accepted, 1e-6)
+
+    @property
+    def doubt(self) -> float:
+        """How far from a close match of the whole face (mm): the median distance over
+        the square of the matched fraction. A fit that matches little of the face is
+        doubtful however well it ranks (see
+        :data:`facefit.fitting.initialization.DOUBTFUL_START_SCORE`)."""
         return self.median / max(self.accepted, 1e-6) ** 2
 
 

@@ -106,10 +106,12 @@ START_ITERATIONS = 10
 STRAGGLER_FACTOR = 1.4
 
 
-#: A judged start scoring above this (:attr:`FrameResult.score`, mm) is doubtful, and the
+#: A judged start whose :attr:`FrameResult.doubt` (mm) exceeds this is doubtful, and the
 #: search is repeated matching the face alone. Measured with the default model: right
-#: poses 1.1–2.4 on 30 bench scans, 1.5–3.0 on scans seen by one camera; wrong ones 3.6–4.6
-#: (one-camera scans, whose missing ears and scalp the whole head's search cannot match).
+#: poses 1.1–2.4 on 30 bench scans, 1.5–3.0 on scans seen by one camera ahead; wrong ones
+#: 3.6–4.6 (one-camera scans, whose missing ears and scalp the whole head's search cannot
+#: match). Right poses of what a camera 50° to the side sees score 2.6–4.1 (half the face
+#: matched): doubtful, and the face's own search finds better ones for some of them.
 DOUBTFUL_START_SCORE = 3.0
 
 
@@ -129,10 +131,10 @@ def judged_start(fitter: FrameFitter, item, *, iterations: int = START_ITERATION
     best = None
     for regions in (ALIGNMENT_REGIONS, FACE_REGIONS):
         if best is not None:
-            if best.score <= DOUBTFUL_START_SCORE:
+            if best.doubt <= DOUBTFUL_START_SCORE:
                 break
             log.info("%s: the alignment's best fit scores %.2f (doubtful above %.1f); "
-                     "searching again with the face alone", item.name, best.score,
+                     "searching again with the face alone", item.name, best.doubt,
                      DOUBTFUL_START_SCORE)
         starts = automatic_poses(model, item.scan, item.index, item.name,
                                  with_scale=with_scale, regions=regions) + list(extra_starts)
@@ -146,9 +148,9 @@ def judged_start(fitter: FrameFitter, item, *, iterations: int = START_ITERATION
 def doubtful_alignment_warning(where: str, result: FrameResult) -> str | None:
     """The warning for a scan whose judged automatic alignment stayed doubtful
     (:data:`DOUBTFUL_START_SCORE`), or None."""
-    if result.score <= DOUBTFUL_START_SCORE:
+    if result.doubt <= DOUBTFUL_START_SCORE:
         return None
-    return (f"{where}: doubtful automatic alignment (its best fit scores {result.score:.1f}; "
+    return (f"{where}: doubtful automatic alignment (its best fit scores {result.doubt:.1f}; "
             f"right poses score under {DOUBTFUL_START_SCORE:g}: {result.median:.2f} mm median "
             f"on {result.accepted:.0%} of the face); check this fit, or give the scan "
             f"landmarks")

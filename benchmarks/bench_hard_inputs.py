@@ -17,8 +17,8 @@ Cases (combine them by name, e.g. ``posejunk``):
   beside the head, as separate pieces of the mesh;
 - ``cloud``: the scan's bare vertices as an ``.xyz`` point cloud;
 - ``outliers``: 5 % more points drawn uniformly in the scan's box grown by 30 % (clouds);
-- ``front``, ``side``: only the triangles facing one camera (ahead, or 50° to the
-  subject's left; a one-view scan);
+- ``front``, ``side``, ``sideright``: only the triangles facing one camera (ahead, or 50°
+  to the subject's left or right; a one-view scan);
 - ``noise``: 0.4 mm of Gaussian noise along the normals (the bench has 0.12).
 """
 
@@ -66,8 +66,9 @@ def make_case(case: str, person: Path, names: list[str], folder: Path, rng):
         truth = np.load(person / f"{name}.truth.npz")
         tv = truth["vertices"].astype(float)
         scale = 1.0 if np.ptp(v, axis=0).max() > 10 else 1e-3   # file units: mm or m
-        if "side" in case or "front" in case:   # what one camera sees (ahead, or 50° left)
-            angle = np.radians(50.0 if "side" in case else 0.0)
+        if "side" in case or "front" in case:   # what one camera sees (ahead, 50° left/right)
+            angle = np.radians(0.0 if "side" not in case else -50.0 if "right" in case
+                               else 50.0)
             look = np.array(json.loads((person / f"{name}.json").read_text())["rotation"]) \
                 @ [np.sin(angle), 0.0, np.cos(angle)]
             f = f[trimesh.Trimesh(v, f, process=False).face_normals @ look > 0.3]

@@ -26,7 +26,8 @@ import numpy as np
 import facefit
 from facefit.fitting.initialization import judged_automatic_pose
 from facefit.fitting.inputs import read_scan_input
-from facefit.fitting.personalize import PersonalizeOptions, _frame_settings
+from facefit.fitting.personalize import _frame_settings
+from facefit.fitting.personalize_options import PersonalizeOptions
 from facefit.video.scan_landmarks import detect_scan_landmarks
 
 REPO = Path(__file__).resolve().parents[1]

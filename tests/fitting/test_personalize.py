@@ -152,6 +152,9 @@ def test_personalized_model_is_the_person(model, person, fitted, tmp_path):
     # The generic identity model keeps the input mesh and has no offsets.
     assert fitted.identity_model.n_vertices == model.n_vertices
     np.testing.assert_array_equal(fitted.identity_model.mean, model.mean)
+    # Exact landmarks sit on the model's own vertices: none moves.
+    assert not fitted.landmark_embedding.moved.any()
+    np.testing.assert_array_equal(fitted.model.landmarks["ibug68"], model.landmarks["ibug68"])
     # Saveable and loadable as a model (what the CLI writes).
     fitted.model.save(tmp_path / "personalized.npz")
     again = load_model(tmp_path / "personalized.npz")

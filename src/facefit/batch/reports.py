@@ -12,7 +12,7 @@ from facefit.batch.manifest import Person
 
 def options_record(options: dict) -> dict:
     """The options as ``report.json`` records them (after a JSON round trip)."""
-    from facefit.fitting.personalize import PersonalizeOptions
+    from facefit.fitting.personalize_options import PersonalizeOptions
 
     opts = PersonalizeOptions.from_kwargs(**options)
     record = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(opts).items()}

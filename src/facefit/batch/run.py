@@ -181,7 +181,7 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
     progress : callable, optional
         ``progress(counts)`` while the batch runs (see :data:`BatchProgress`).
     **options
-        Fields of :class:`facefit.fitting.personalize.PersonalizeOptions`, for everyone.
+        Fields of :class:`facefit.fitting.personalize_options.PersonalizeOptions`, for everyone.
 
     Returns
     -------
@@ -198,7 +198,7 @@ def personalize_many(manifest: str | PathLike | Sequence[Person], out: str | Pat
         After cancelling the tasks and writing ``batch.json``: rerun to resume.
     """
     from facefit._options import check_subdivision
-    from facefit.fitting.personalize import PersonalizeOptions
+    from facefit.fitting.personalize_options import PersonalizeOptions
 
     opts = PersonalizeOptions.from_kwargs(**options)
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:

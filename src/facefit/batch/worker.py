@@ -176,7 +176,8 @@ def personalize_person(person: Person, folder: str, *, model: str = "default",
     from threadpoolctl import threadpool_limits
 
     from facefit._options import check_subdivision
-    from facefit.fitting.personalize import PersonalizeOptions, personalize
+    from facefit.fitting.personalize import personalize
+    from facefit.fitting.personalize_options import PersonalizeOptions
     from facefit.output.personalization import write_personalization
     from facefit.output.personalization_report import attach_landmarks
 

@@ -41,7 +41,8 @@ def run_personalization(model_name: str, scans: list[Path], landmarks: list[Path
     command's wall time.
     """
     from facefit._options import check_subdivision
-    from facefit.fitting.personalize import PersonalizeOptions, personalize
+    from facefit.fitting.personalize import personalize
+    from facefit.fitting.personalize_options import PersonalizeOptions
     from facefit.models import load_model
     from facefit.output.folders import check_output_folder
     from facefit.output.personalization import write_personalization

@@ -7,7 +7,7 @@ scan's correspondences (model-to-scan point-to-plane rows, the scan-to-model pul
 into the same rows, landmark point pairs) and takes the joint Gauss–Newton step of
 :mod:`facefit.fitting.joint` in the coefficients and every pose; with offsets, ``U*``
 (:func:`facefit.fitting.joint.normal_offset_step`) first. ``options`` are the
-:class:`facefit.fitting.personalize.PersonalizeOptions` of the run. The scans'
+:class:`facefit.fitting.personalize_options.PersonalizeOptions` of the run. The scans'
 correspondences, independent of each other, are found in worker processes forked once per
 pass (:class:`facefit._parallel.ForkedPool`).
 """
@@ -59,7 +59,7 @@ from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
 if TYPE_CHECKING:
-    from facefit.fitting.personalize import PersonalizeOptions
+    from facefit.fitting.personalize_options import PersonalizeOptions
     from facefit.video.scan_landmarks import ScanLandmarks
 
 log = logging.getLogger(__name__)
@@ -447,7 +447,7 @@ def refined_identity(model: FaceModel, states: list[ScanState], identity: np.nda
                      opts: PersonalizeOptions, *, progress: ProgressCallback | None = None,
                      jobs: int | None = None) -> tuple[np.ndarray, list[dict]]:
     """The identity after pass 1, refined jointly with a smooth ``U*`` that is then dropped
-    (``opts.refinement_*``; see :class:`facefit.fitting.personalize.PersonalizeOptions`).
+    (``opts.refinement_*``; see :class:`facefit.fitting.personalize_options.PersonalizeOptions`).
 
     Parameters
     ----------

@@ -44,6 +44,18 @@ def first_non_finite(array: np.ndarray) -> tuple[int, ...]:
                                                   array.shape))
 
 
+def _vertex_id_sets(kind: str, table: Mapping[str, Any] | None, n_vertices: int
+                    ) -> dict[str, np.ndarray]:
+    """Named vertex-id sets as ``(L,)`` int64 arrays (``-1``: undefined), checked against
+    the model's ``n_vertices``; ``kind`` names them in the error."""
+    sets = {k: np.asarray(v, dtype=np.int64).reshape(-1) for k, v in (table or {}).items()}
+    for name, ids in sets.items():
+        if ids.size and (ids.max() >= n_vertices or ids.min() < -1):
+            raise InvalidInputError(f"{kind} {name!r} holds vertex ids {ids.min()}..{ids.max()}, "
+                                    f"but the model has {n_vertices} vertices")
+    return sets
+
+
 class FaceModel(ABC):
     """A statistical face model: a mean mesh plus identity and expression variation.
 
@@ -126,17 +138,8 @@ class FaceModel(ABC):
                 f"priors have {len(self.identity_prior)} identity / {len(self.expression_prior)} "
                 f"expression entries, expected {n_id} / {n_ex}"
             )
-        self.landmarks = {k: np.asarray(v, dtype=np.int64).reshape(-1)
-                          for k, v in (landmarks or {}).items()}
-        self.regions = {k: np.asarray(v, dtype=np.int64).reshape(-1)
-                        for k, v in (regions or {}).items()}
-        for kind, table in (("landmark set", self.landmarks), ("region", self.regions)):
-            for name, ids in table.items():
-                if ids.size and (ids.max() >= len(mean) or ids.min() < -1):
-                    raise InvalidInputError(
-                        f"{kind} {name!r} holds vertex ids {ids.min()}..{ids.max()}, but the "
-                        f"model has {len(mean)} vertices"
-                    )
+        self.landmarks = _vertex_id_sets("landmark set", landmarks, len(mean))
+        self.regions = _vertex_id_sets("region", regions, len(mean))
         self.identity = (np.zeros(n_id) if identity is None
                          else self._coerce(identity, self.identity_names, "identity"))
         self.metadata = dict(metadata or {})
@@ -254,19 +257,28 @@ class FaceModel(ABC):
                                       **self._init_kwargs())
 
     def with_mean(self, mean: np.ndarray, *, identity=None,
-                  metadata: Mapping[str, Any] | None = None) -> FaceModel:
+                  metadata: Mapping[str, Any] | None = None,
+                  landmarks: Mapping[str, np.ndarray] | None = None) -> FaceModel:
         """A copy with a new mean ``(N, 3)`` (e.g. ``S + U*``), same bases.
 
         ``identity`` replaces the stored identity coefficients (the fitted ``θ`` of a
-        personalised model); ``metadata`` entries are merged into the copy's metadata.
+        personalised model); ``metadata`` entries are merged into the copy's metadata;
+        ``landmarks`` sets (name → ``(L,)`` vertex ids, ``-1`` where undefined) replace the
+        copy's sets of those names.
+
+        Raises
+        ------
+        InvalidInputError
+            When ``mean`` has another shape, or a landmark id is not a vertex.
         """
         mean = np.asarray(mean, dtype=np.float64)
         if mean.shape != self.mean.shape:
             raise InvalidInputError(f"new mean must have shape {self.mean.shape}, got {mean.shape}")
+        landmarks = _vertex_id_sets("landmark set", landmarks, len(mean))
         # the bases are never modified in place, so the copy shares them
         clone = copy.copy(self)
         clone.regions = dict(self.regions)
-        clone.landmarks = dict(self.landmarks)
+        clone.landmarks = {**self.landmarks, **landmarks}
         clone.metadata = copy.deepcopy(self.metadata)
         clone.mean = mean.copy()
         if identity is not None:

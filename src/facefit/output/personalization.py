@@ -7,7 +7,8 @@
 - ``fits/<scan stem>.generic.ply`` and ``fits/<scan stem>.personalized.ply``: the fitted
   meshes of both passes in **that scan's own frame and units**, to overlay on the scan;
 - ``report.json``: per scan, scan→fit and fit→scan distances (RMS/median/p95, mm) of both
-  passes, poses, main expression weights, iterations and timings;
+  passes, poses, main expression weights, iterations and timings, and the landmarks the
+  given annotations moved (``landmark_embedding``, :mod:`facefit.fitting.landmark_embedding`);
 - ``report.html``: the same with an interactive 3D view of the fits over the scans, charts
   of the expression weights and the convergence, and error heat maps (generic vs
   personalised) per scan; ``plotly.min.js`` beside it draws the interactive parts
@@ -95,6 +96,9 @@ def report_dict(result: PersonalizationResult, stems: list[str]) -> dict:
         "options": {k: list(v) if isinstance(v, tuple) else v
                     for k, v in vars(result.options).items()},
         "warnings": result.warnings,
+        # the landmarks the given annotations moved to other vertices of the models
+        "landmark_embedding": (result.landmark_embedding.summary()
+                               if result.landmark_embedding is not None else None),
         "scans": scans,
         "history": result.history,
     }

@@ -1,18 +1,22 @@
-"""Personalised expression shapes: the ridge distribution of residuals onto units, and a
-person whose expressions differ from the model's."""
+"""Personalised expression shapes: the ridge distribution of residuals onto units, the
+residual fields they come from, and a person whose expressions differ from the model's."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from _fitting_helpers import EXPRESSIONS, POSES
-from _synthetic import face_model, person_detail, subdivide
+from _synthetic import bumps, face_model, person_detail, subdivide
 
 from facefit.fitting.correctives import expression_correctives, unit_support
+from facefit.fitting.passes import PassFitter, ScanState
 from facefit.fitting.personalize import personalize
+from facefit.fitting.personalize_options import PersonalizeOptions
 from facefit.fitting.tracking import track
+from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.scan import Scan
+from facefit.geometry.transforms import Similarity
 
 
 def test_one_scan_one_unit_takes_its_share_of_the_residual():
@@ -141,3 +145,29 @@ def test_a_person_who_smiles_differently_gets_their_own_expression_shapes():
         errors.append(np.median(np.linalg.norm(fit.pose.apply(fit.vertices[:n])
                                                - POSES[0].apply(truth), axis=1)))
     assert errors[1] < 0.9 * errors[0]
+
+
+def test_a_residual_field_several_mm_deep_is_reached_by_updating_its_correspondences():
+    # A 4 mm bump along the normals, only 2-3 model edges wide: the first correspondences'
+    # closest points on its flanks are not yet its own, so one step leaves 0.66 mm of its
+    # top 6 vertices unreached; updated on the fit plus the field so far, 0.55 mm
+    # (converged by the third update: the smooth prior holds the rest).
+    model = face_model()
+    normals = vertex_normals(model.mean, model.faces)
+    unit = model.mean / np.linalg.norm(model.mean, axis=1, keepdims=True)
+    bump = 4.0 * bumps(unit, [[0.3, -0.1, 1.0]], 0.12)[:, 0]
+    vertices, faces = subdivide(model.mean + bump[:, None] * normals, model.faces)
+    scan = Scan.from_arrays(vertices, faces, units="mm")
+    state = ScanState("bump", scan, ClosestPoints.from_scan(scan), Similarity.identity(),
+                      None, None, None, model.expression_vector())
+    fitter = PassFitter(model, [state], PersonalizeOptions(), None)
+    fitter.jobs, fitter.directions = 1, normals
+    top = bump > 2.0
+    errors = {}
+    for updates in (1, 3, 5):
+        field = fitter.residual_fields(model.identity_vector(), np.zeros(model.n_vertices),
+                                       [0], landmark_weight=0.0, max_distance=10.0,
+                                       updates=updates)[0]
+        errors[updates] = np.mean(np.abs(field - bump)[top])
+    assert errors[3] < 0.9 * errors[1]
+    assert errors[5] == pytest.approx(errors[3], abs=0.01)

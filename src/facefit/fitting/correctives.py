@@ -53,6 +53,14 @@ CORRECTIVE_RIDGE = 0.03
 #: held-out tracking moved by at most 0.01 mm.
 RESIDUAL_MAX_DISTANCE_MM = 10.0
 
+#: Correspondence updates of each residual field
+#: (:meth:`facefit.fitting.passes.PassFitter.residual_fields`): the field found on the first
+#: correspondences leaves part of a surface several mm away, whose closest points on the fit
+#: are not yet its own. ICT's bench people with landmarks, open mouths, 1 / 3 / 6 updates:
+#: person011_0 0.487 / – / 0.479, person011_1 0.558 / 0.536 / 0.534, person011_2 0.536 /
+#: 0.486 / – mm RMS; the other scans within 0.01 mm.
+RESIDUAL_UPDATES = 3
+
 #: A scan is an expression scan (it informs the correctives) when a weight exceeds this.
 MIN_EXPRESSION_WEIGHT = 0.05
 
@@ -132,7 +140,8 @@ def with_expression_correctives(model: FaceModel, fine: FaceModel, fitter: PassF
         return fine
     fields = fitter.residual_fields(identity, offsets, expressive,
                                     landmark_weight=landmark_weight,
-                                    max_distance=RESIDUAL_MAX_DISTANCE_MM)
+                                    max_distance=RESIDUAL_MAX_DISTANCE_MM,
+                                    updates=RESIDUAL_UPDATES)
     n = model.n_vertices
     residuals = fields[:, :n, None] * fitter.directions[None, :n]
     # a unit's correction stays where the unit moves the face: the residual a smile leaves

@@ -413,13 +413,16 @@ class PassFitter:
         return identity, offsets
 
     def residual_fields(self, identity: np.ndarray, offsets: np.ndarray, scans: list[int], *,
-                        landmark_weight: float, max_distance: float) -> np.ndarray:
+                        landmark_weight: float, max_distance: float,
+                        updates: int = 1) -> np.ndarray:
         """For the states ``scans`` (indices), what the fit still misses: ``(K, N)`` offsets
         (mm) along :attr:`directions` that would fit each scan alone on top of the current
         fit (``offsets``, ``(N,)``, included), under a smooth (quadratic Laplacian) prior.
 
         Correspondences within ``max_distance`` (mm; never below the pass's final
-        threshold), with the pass's normal and border checks.
+        threshold), with the pass's normal and border checks, found ``updates`` times:
+        each time on the fit plus the field so far, as an ICP does (a surface several mm
+        away is not reached in one step, whose closest points are not yet its own).
         """
         o = self.options
         n = self.model.n_vertices
@@ -430,11 +433,15 @@ class PassFitter:
         def field(k: int) -> np.ndarray:
             state = dataclasses.replace(self.states[k])  # its `last` stays the pass's
             samples = CoverageSamples.from_scan(state.scan, state.pose, self.coverage_box)
-            data = self.scan_data(state, samples, identity, self._offsets(offsets),
-                                  max_distance=max(max_distance, o.max_distance[1]),
-                                  landmark_weight=landmark_weight)
-            return normal_offset_step([data], self.operator, self.directions, np.zeros(n),
-                                      regularizer_weights=omega, offset_weight=o.offset_weight)
+            found = np.zeros(n)
+            for _ in range(updates):
+                data = self.scan_data(state, samples, identity, self._offsets(offsets + found),
+                                      max_distance=max(max_distance, o.max_distance[1]),
+                                      landmark_weight=landmark_weight)
+                found = normal_offset_step([data], self.operator, self.directions, found,
+                                           regularizer_weights=omega,
+                                           offset_weight=o.offset_weight)
+            return found
 
         return np.stack(fork_map(field, scans, jobs=self.jobs))
 

@@ -231,10 +231,41 @@ def test_personalised_default_model_file_is_small_and_exact(tmp_path):
         np.testing.assert_array_equal(back.regions[name], person.regions[name])
 
 
-def test_bases_that_are_not_midpoint_averages_stay_dense(linear_model, tmp_path):
+def _with_fine_expressions(person, rows, seed=3):
+    """``person`` whose expression unit 0 differs from the interpolation at ``rows`` (new
+    vertices of the fine mesh), as a personalised model's own expression shapes do."""
+    basis = person.expression_basis.copy()
+    basis[rows, :, 0] += np.random.default_rng(seed).normal(scale=0.3, size=(len(rows), 3))
+    return person.with_expression_basis(basis)
+
+
+def test_sparse_fine_detail_is_stored_beside_the_coarse_bases(linear_model, tmp_path):
     person = _personalised(linear_model)
+    new = np.arange(linear_model.n_vertices, person.n_vertices)
+    fine = _with_fine_expressions(person, new[:3])
+    save_native(fine, tmp_path / "person.npz")
+    stored = _stored(tmp_path / "person.npz")
+    assert int(stored["format_version"]) == 2 and int(stored["basis_levels"]) == 1
+    assert len(stored["expression_basis"]) == linear_model.n_vertices
+    np.testing.assert_array_equal(stored["detail/expression_basis/rows"], new[:3])
+    np.testing.assert_array_equal(stored["detail/expression_basis/columns"], [0, 0, 0])
+    assert not any(key.startswith("detail/identity_basis") for key in stored)
+    back = load_native(tmp_path / "person.npz")
+    np.testing.assert_allclose(back.expression_basis, fine.expression_basis, atol=1e-12)
+    np.testing.assert_array_equal(back.identity_basis, fine.identity_basis)
+    # the detail's own precision can be lower than the file's
+    save_native(fine, tmp_path / "half.npz", dtype=np.float32, detail_dtype=np.float16)
+    assert _stored(tmp_path / "half.npz")["detail/expression_basis/values"].dtype == np.float16
+    half = load_native(tmp_path / "half.npz")
+    np.testing.assert_allclose(half.expression_basis, fine.expression_basis, atol=2e-3)
+
+
+def test_bases_that_are_not_midpoint_averages_stay_dense(linear_model, tmp_path):
+    # every new vertex off its edge ends' average: detail would outweigh dense storage
+    person = _personalised(linear_model)
+    new = np.arange(linear_model.n_vertices, person.n_vertices)
     bumped = person.identity_basis.copy()
-    bumped[-1, 0, 0] += 1e-3  # one new vertex no longer halfway between its edge ends
+    bumped[new] += 1e-3
     odd = facefit.LinearFaceModel(person.mean, person.faces, bumped, person.expression_basis,
                                   identity_names=person.identity_names,
                                   expression_names=person.expression_names)
@@ -242,6 +273,36 @@ def test_bases_that_are_not_midpoint_averages_stay_dense(linear_model, tmp_path)
     stored = _stored(tmp_path / "odd.npz")
     assert int(stored["format_version"]) == 1 and "basis_levels" not in stored
     np.testing.assert_array_equal(load_native(tmp_path / "odd.npz").identity_basis, bumped)
+    # detail only on the finest level: a model subdivided twice whose level-1 vertices
+    # differ is stored on its level-1 mesh (their difference reaches the finest level's
+    # interpolation as detail), and comes back as it was
+    twice = _personalised(linear_model, levels=2)
+    middle = np.arange(linear_model.n_vertices, person.n_vertices)   # level-1 vertices
+    changed = _with_fine_expressions(twice, middle[:2])
+    save_native(changed, tmp_path / "twice.npz")
+    stored = _stored(tmp_path / "twice.npz")
+    assert int(stored["basis_levels"]) == 1 and len(stored["expression_basis"]) == len(
+        person.mean)
+    np.testing.assert_allclose(load_native(tmp_path / "twice.npz").expression_basis,
+                               changed.expression_basis, atol=1e-12)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"detail/expression_basis/rows": np.array([0, 1, 10**6])},
+     r"'?detail/expression_basis/rows'?: expected ids below \d+"),
+    ({"detail/expression_basis/columns": np.array([0, 0])},
+     r"detail/expression_basis/values: expected \(3, 3\) beside 3 rows and 2 columns"),
+    ({"detail/expression_basis/values": np.full((3, 3), np.nan)}, r"holds NaN or inf"),
+    ({"detail/mean/rows": np.array([0])}, r"'detail/mean/...': detail of no subdivided basis"),
+])
+def test_bad_detail_entries_name_the_file_and_the_entry(linear_model, tmp_path, change,
+                                                        message):
+    person = _personalised(linear_model)
+    new = np.arange(linear_model.n_vertices, person.n_vertices)
+    arrays = model_arrays(_with_fine_expressions(person, new[:3]))
+    np.savez(tmp_path / "bad.npz", **dict(arrays, **change))
+    with pytest.raises(FileFormatError, match=r"bad.npz: .*" + message):
+        load_native(tmp_path / "bad.npz")
 
 
 @pytest.mark.parametrize(("change", "message"), [

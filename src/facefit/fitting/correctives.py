@@ -61,7 +61,8 @@ RESIDUAL_MAX_DISTANCE_MM = 10.0
 #: 0.486 / – mm RMS; the other scans within 0.01 mm.
 RESIDUAL_UPDATES = 3
 
-#: A scan is an expression scan (it informs the correctives) when a weight exceeds this.
+#: A scan is an expression scan (it informs the correctives) when a weight exceeds this,
+#: and only the units it uses above this take a share of its residual.
 MIN_EXPRESSION_WEIGHT = 0.05
 
 
@@ -122,33 +123,36 @@ def expression_correctives(residuals: np.ndarray, expressions: np.ndarray, *,
     return np.einsum("kj,ij,ikc->icj", psi, mask, solved)
 
 
-def with_expression_correctives(model: FaceModel, fine: FaceModel, fitter: PassFitter,
-                      identity: np.ndarray, offsets: np.ndarray, *, landmark_weight: float,
-                      subdivide: int) -> FaceModel:
-    """``fine`` (``model`` subdivided ``subdivide`` times, as ``fitter`` fits it) with the
-    expression correctives of ``fitter``'s scans at ``identity`` and the normal ``offsets``
-    ``(N,)`` of ``U*``, or ``fine`` itself when the model is not linear or no scan (but a
-    designated neutral) shows an expression.
+def with_expression_correctives(fine: FaceModel, fitter: PassFitter, identity: np.ndarray,
+                                offsets: np.ndarray, *, landmark_weight: float) -> FaceModel:
+    """``fine`` (the model ``fitter`` fits, subdivided or not) with the expression
+    correctives of ``fitter``'s scans at ``identity`` and the normal ``offsets`` ``(N,)`` of
+    ``U*``, or ``fine`` itself when the model is not linear or no scan (but a designated
+    neutral) shows an expression.
 
-    The correctives are formed on ``model``'s own vertices (the first ones of the
-    subdivided mesh) and subdivided with the rest of the basis, so the personalised model
-    stays a subdivision of a coarse one (and its file stays small).
+    The correctives are formed on ``fine``'s own vertices: a subdivided mesh holds what an
+    open mouth does to the chin that its coarse vertices cannot (ICT's bench people with
+    landmarks, open mouths, formed on the coarse vertices and interpolated / on the fine
+    ones: 0.48 / 0.54 / 0.49 → 0.47 / 0.50 / 0.43 mm RMS). The model file keeps them as
+    sparse detail beside its coarse bases (:mod:`facefit.models.native`).
     """
     expressive = [k for k, s in enumerate(fitter.states)
                   if not s.neutral and s.expression.max(initial=0.0) > MIN_EXPRESSION_WEIGHT]
-    if not expressive or not hasattr(model, "with_expression_basis"):
+    if not expressive or not hasattr(fine, "with_expression_basis"):
         return fine
     fields = fitter.residual_fields(identity, offsets, expressive,
                                     landmark_weight=landmark_weight,
                                     max_distance=RESIDUAL_MAX_DISTANCE_MM,
                                     updates=RESIDUAL_UPDATES)
-    n = model.n_vertices
-    residuals = fields[:, :n, None] * fitter.directions[None, :n]
+    residuals = fields[:, :, None] * fitter.directions[None]
     # a unit's correction stays where the unit moves the face: the residual a smile leaves
     # on the forehead is not the smile's (and zeros keep the model file small)
-    delta = expression_correctives(residuals, np.stack([fitter.states[k].expression
-                                                        for k in expressive]),
-                                   support=unit_support(model.expression_basis))
+    # a unit a scan barely uses (under MIN_EXPRESSION_WEIGHT) takes none of its residual:
+    # its share would be noise, and every unit with a correction adds to the model file
+    weights = np.stack([fitter.states[k].expression for k in expressive])
+    weights = np.where(weights > MIN_EXPRESSION_WEIGHT, weights, 0.0)
+    delta = expression_correctives(residuals, weights,
+                                   support=unit_support(fine.expression_basis))
     log.info("expression correctives from %d scans: up to %.2f mm per unit", len(expressive),
              float(np.linalg.norm(delta, axis=1).max(initial=0.0)))
-    return model.with_expression_basis(model.expression_basis + delta).subdivided(subdivide)
+    return fine.with_expression_basis(fine.expression_basis + delta)

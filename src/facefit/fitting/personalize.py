@@ -308,7 +308,7 @@ def personalize(model: FaceModel | str | PathLike, scans: Sequence[Scan | str | 
     offsets = fitter2._offsets(normal_offsets)
     if opts.expression_correctives:
         fine = with_expression_correctives(
-            model, fine, fitter2, identity, normal_offsets, subdivide=opts.subdivide,
+            fine, fitter2, identity, normal_offsets,
             landmark_weight=resolution * opts.landmark_weight * opts.landmark_floor)
     timings["pass2"] = time.perf_counter() - t0
 

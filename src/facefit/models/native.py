@@ -27,6 +27,9 @@ key                         dtype, shape                meaning
 ``metadata_json``           str scalar                  JSON: name, source, licence, ...
 ``basis_levels``            int scalar                  version 2 only, see below
 ``basis_faces``             int (F₀, 3)                 version 2 only, see below
+``detail/<basis>/rows``     int (M,)                    version 2 only, optional, see below
+``detail/<basis>/columns``  int (M,)                    likewise
+``detail/<basis>/values``   float (M, 3)                likewise
 ==========================  ==========================  =======================================
 
 Floating-point arrays keep the dtype they were saved with (the embedded default model is
@@ -41,7 +44,12 @@ next to the model's own ``mean``, ``faces``, landmarks and regions (all on the f
 Loading subdivides the bases again with the same operator, so the model comes back as it
 was saved: bit for bit where the coarse bases are exactly representable in the file's
 dtype (a personalised default model in float32), else within that dtype's rounding (as a
-dense file would be). :func:`save_native` writes this form whenever the bases are such an
+dense file would be). A basis may also differ from the interpolation on the model's own
+(finest) mesh, where that difference is sparse (a personalised model's own expression
+shapes, :mod:`facefit.fitting.correctives`, are formed on the fine mesh): the
+``detail/<basis>/...`` entries hold it as ``M`` triples of a row (vertex), a column (the
+basis reshaped ``(N, 3, C)``, e.g. the expression unit) and its 3-vector, added after the
+interpolation. :func:`save_native` writes this form whenever the bases are such an
 interpolation (checked, not assumed), and version 1 otherwise; files of both versions load.
 
 The format knows no model class: each :class:`~facefit.models.base.FaceModel` subclass is
@@ -134,13 +142,34 @@ def _subdivide_bases(bases: dict[str, np.ndarray], faces: np.ndarray, levels: in
     return bases, faces
 
 
-def _coarse_bases(model: FaceModel, dtype) -> tuple[int, np.ndarray, dict[str, np.ndarray]]:
+#: Largest fraction of a basis's (vertex, column) pairs that may differ from the
+#: interpolation of the coarser basis and still be stored compactly, as sparse detail.
+MAX_DETAIL_FRACTION = 0.25
+
+#: A basis's finest-level detail: ``(rows (M,), columns (M,), values (M, 3))``.
+Detail = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _sparse_detail(residual: np.ndarray, tolerance: float) -> Detail | None:
+    """The entries of ``residual`` ``(N, 3, ...)`` above ``tolerance`` as sparse detail, or
+    None when more than :data:`MAX_DETAIL_FRACTION` of its (vertex, column) pairs have any."""
+    flat = residual.reshape(len(residual), 3, -1)
+    used = np.abs(flat).max(axis=1) > tolerance                          # (N, C)
+    if used.sum() > MAX_DETAIL_FRACTION * used.size:
+        return None
+    rows, columns = np.nonzero(used)
+    return rows, columns, flat[rows, :, columns]
+
+
+def _coarse_bases(model: FaceModel, dtype
+                  ) -> tuple[int, np.ndarray, dict[str, np.ndarray], dict[str, Detail]]:
     """How often the bases of ``model`` are a midpoint subdivision of coarser bases.
 
     Peels subdivision levels off while the triangles are those of
     :func:`facefit.geometry.subdivision.midpoint_subdivision` of coarser ones and the bases
     of the new vertices are the averages of their edge ends, up to the rounding of ``dtype``
-    (what storing them densely in ``dtype`` would cost anyway).
+    (what storing them densely in ``dtype`` would cost anyway); on the finest level a
+    sparse difference (:func:`_sparse_detail`) is kept as detail.
 
     Returns
     -------
@@ -151,11 +180,13 @@ def _coarse_bases(model: FaceModel, dtype) -> tuple[int, np.ndarray, dict[str, n
     bases : dict of str to (N₀, ...) float64
         The coarsest bases (the first ``N₀`` rows of the model's: old vertices keep their
         ids).
+    detail : dict of str to Detail
+        Per basis that has it, the finest level's difference from the interpolation.
     """
     from facefit.geometry.subdivision import midpoint_subdivision
 
     faces, bases = model.faces, _basis_arrays(model)
-    levels = 0
+    levels, detail = 0, {}
     eps = float(np.finfo(dtype).eps) if np.issubdtype(dtype, np.floating) else 0.0
     while levels < MAX_BASIS_LEVELS and len(faces) and len(faces) % 4 == 0:
         n_fine, quarter = len(next(iter(bases.values()))), len(faces) // 4
@@ -169,29 +200,35 @@ def _coarse_bases(model: FaceModel, dtype) -> tuple[int, np.ndarray, dict[str, n
         if not np.array_equal(fine, faces):
             break
         coarser = {key: value[:n_coarse] for key, value in bases.items()}
-        close = True
+        found: dict[str, Detail] | None = {}
         for key, value in bases.items():
-            rebuilt = operator @ coarser[key].reshape(n_coarse, -1)
-            scale = float(np.abs(value).max(initial=0.0))
-            if np.abs(rebuilt - value.reshape(n_fine, -1)).max(initial=0.0) > eps * scale:
-                close = False
+            residual = value - map_bases(operator, {key: coarser[key]})[key]
+            tolerance = eps * float(np.abs(value).max(initial=0.0))
+            if np.abs(residual).max(initial=0.0) <= tolerance:
+                continue
+            sparse = _sparse_detail(residual, tolerance) if levels == 0 else None
+            if sparse is None:
+                found = None
                 break
-        if not close:
+            found[key] = sparse
+        if found is None:
             break
+        detail.update(found)
         faces, bases, levels = coarse, coarser, levels + 1
-    return levels, faces, bases
+    return levels, faces, bases, detail
 
 
-def model_arrays(model: FaceModel, *, dtype=np.float64, compact: bool = True
-                 ) -> dict[str, np.ndarray]:
-    """The native-format arrays of ``model`` (floating-point data cast to ``dtype``).
+def model_arrays(model: FaceModel, *, dtype=np.float64, compact: bool = True,
+                 detail_dtype=None) -> dict[str, np.ndarray]:
+    """The native-format arrays of ``model`` (floating-point data cast to ``dtype``, the
+    bases' sparse detail to ``detail_dtype``, by default ``dtype``).
 
     ``compact``: a model whose bases are a midpoint subdivision of coarser ones (a
     personalised model) stores them once, on the coarse mesh (format version 2, see the
     module docstring); otherwise, or with ``compact=False``, the dense bases (version 1).
     """
-    levels, coarse_faces, bases = _coarse_bases(model, dtype) if compact else (
-        0, model.faces, _basis_arrays(model))
+    levels, coarse_faces, bases, detail = _coarse_bases(model, dtype) if compact else (
+        0, model.faces, _basis_arrays(model), {})
     index_type = np.int32 if model.n_vertices < 2**31 else np.int64
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT_NAME),
@@ -214,6 +251,10 @@ def model_arrays(model: FaceModel, *, dtype=np.float64, compact: bool = True
     if levels:
         arrays["basis_levels"] = np.array(levels)
         arrays["basis_faces"] = coarse_faces.astype(index_type)
+    for key, (rows, columns, values) in detail.items():
+        arrays[f"detail/{key}/rows"] = rows.astype(np.int32)
+        arrays[f"detail/{key}/columns"] = columns.astype(np.int32)
+        arrays[f"detail/{key}/values"] = values.astype(detail_dtype or dtype)
     for name, ids in model.landmarks.items():
         arrays[f"landmarks/{name}"] = ids.astype(np.int32)
     for name, ids in model.regions.items():
@@ -228,19 +269,21 @@ NPZ_COMPRESSLEVEL = 3
 
 
 def save_native(model: FaceModel, path: str | PathLike, *, dtype=np.float64,
-                compresslevel: int = NPZ_COMPRESSLEVEL, compact: bool = True) -> None:
+                compresslevel: int = NPZ_COMPRESSLEVEL, compact: bool = True,
+                detail_dtype=None) -> None:
     """Write ``model`` to ``path`` (``.npz``) atomically.
 
     ``dtype=np.float32`` halves the size at ~1e-4 mm precision (used for the embedded model).
     ``compact``: the bases of a subdivided model (a personalised one) are stored once, on
     the coarse mesh (see the module docstring: the default model personalised is 7.0 MiB
-    instead of 29 MB in float32). ``compresslevel``: zlib level 1–9, 0 to store the
-    arrays uncompressed.
+    instead of 29 MB in float32). ``detail_dtype``: that of the bases' sparse detail
+    (default ``dtype``). ``compresslevel``: zlib level 1–9, 0 to store the arrays
+    uncompressed.
     """
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
-    arrays = model_arrays(model, dtype=dtype, compact=compact)
+    arrays = model_arrays(model, dtype=dtype, compact=compact, detail_dtype=detail_dtype)
     with atomic_path(path) as tmp:
         write_npz(tmp, arrays, compresslevel=compresslevel)
 
@@ -356,7 +399,13 @@ def load_native(path: str | PathLike) -> FaceModel:
         )
         mean, faces = need("mean", ndim=2), need("faces", "iu", 2)
         bases = {key: need(key, ndim=ndim) for key, ndim in model_class.basis_ndims.items()}
-        if version >= 2 and "basis_levels" in arrays:
+        compact = version >= 2 and "basis_levels" in arrays
+        stray = sorted({key.split("/")[1] for key in arrays if key.startswith("detail/")}
+                       - (set(bases) if compact else set()))
+        if stray:
+            raise FileFormatError(path, f"entries 'detail/{stray[0]}/...': detail of no "
+                                        f"subdivided basis of this {kind} model")
+        if compact:
             bases = _rebuilt_bases(path, arrays, need, bases, faces, len(mean))
         return model_class.from_basis_arrays(mean, faces, bases, **common)
 
@@ -395,4 +444,28 @@ def _rebuilt_bases(path: Path, arrays: dict, need, bases: dict[str, np.ndarray],
     if n_fine != n_vertices:
         raise FileFormatError(path, f"the bases subdivided {int(levels)} times have {n_fine} "
                                     f"vertices, but the mean has {n_vertices}")
+    for key, value in dense.items():
+        if f"detail/{key}/rows" in arrays:
+            _add_detail(path, need, key, value.reshape(n_fine, 3, -1))
     return dense
+
+
+def _add_detail(path: Path, need, key: str, basis: np.ndarray) -> None:
+    """Add the ``detail/<key>/...`` entries to ``basis`` ``(N, 3, C)`` (a view of the
+    rebuilt basis), after checking their shapes, ranges and values."""
+    prefix = f"detail/{key}/"
+    rows, columns = need(prefix + "rows", "iu", 1), need(prefix + "columns", "iu", 1)
+    values = need(prefix + "values", "f", 2)
+    if not len(rows) == len(columns) == len(values) or values.shape[1:] != (3,):
+        raise FileFormatError(path, f"entry {prefix}values: expected ({len(rows)}, 3) "
+                                    f"beside {len(rows)} rows and {len(columns)} columns, "
+                                    f"found {values.shape}")
+    for name, index, size in (("rows", rows, basis.shape[0]), ("columns", columns,
+                                                                basis.shape[2])):
+        if index.size and (index.min() < 0 or index.max() >= size):
+            raise FileFormatError(path, f"entry {prefix}{name}: expected ids below {size}, "
+                                        f"found {index.min()}..{index.max()}")
+    if not np.all(np.isfinite(values)):
+        raise FileFormatError(path, f"entry {prefix}values: holds NaN or inf")
+    np.add.at(basis, (rows.astype(np.int64), slice(None), columns.astype(np.int64)),
+              values.astype(np.float64))

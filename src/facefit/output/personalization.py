@@ -123,7 +123,9 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
         # report (zlib releases the GIL: 0.9 s of the 4.3 s of writing, hidden on 2 cores).
         # float32 keeps the files at half the size; 1e-5 mm is far below any fit error.
         # The personalised model's bases are the source's subdivided: stored once, on
-        # the coarse mesh (native format version 2; 7.0 MiB instead of 28 MB)
+        # the coarse mesh (native format version 2; 7.0 MiB instead of 28 MB), with the
+        # person's own expression shapes on the fine mesh as sparse detail in float16
+        # (2^-11 of each value: 1 µm on a 2 mm correction; 0.6 instead of 1.2 MB)
         with ThreadPoolExecutor(max_workers=1) as pool:
             models = pool.submit(_save_models, result, tmp)
             for fit, stem in zip(result.fits, stems, strict=True):
@@ -141,5 +143,6 @@ def write_personalization(result: PersonalizationResult, out_dir: str | PathLike
 
 
 def _save_models(result: PersonalizationResult, folder: Path) -> None:
-    save_native(result.model, folder / "personalized.npz", dtype=np.float32)
+    save_native(result.model, folder / "personalized.npz", dtype=np.float32,
+                detail_dtype=np.float16)
     save_native(result.identity_model, folder / "identity.npz", dtype=np.float32)

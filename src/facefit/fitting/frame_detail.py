@@ -24,7 +24,11 @@ detail, 0.37 / 0.31 with it; the identity-only model 1.11 / 0.97 → 0.74 / 0.61
 bench's held-out scans (dperson021_0): vertex error against the truth 0.355 / 0.336 mm
 median without, 0.358 / 0.337 with (the detail moves vertices along the normals only).
 Cost on the 17k-vertex personalised model: 30–65 ms a frame (a 20k-point cloud, a 90k-vertex
-scan). Every face vertex as data (12.9k) gives 0.339 / 0.288 mm on those scans, at 100–150 ms.
+scan). Every face vertex as data (12.9k) gave 0.339 / 0.288 mm on those scans, at 100–150 ms;
+:func:`facefit.fitting.tracking.track` uses every unmasked face vertex (8.1k on the
+personalised default model) since its own expression shapes are formed on its fine mesh:
+person011_0 / _1 / _2 test0 0.395 / 0.627 / 0.491 mm with the 4,000, 0.360 / 0.606 / 0.482
+with every one, for 1.9× the time.
 """
 
 from __future__ import annotations

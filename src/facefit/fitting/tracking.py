@@ -34,6 +34,7 @@ from facefit.fitting.frame_fit import (
     FrameResult,
     FrameSettings,
     best_start,
+    data_subset,
 )
 from facefit.fitting.initialization import judged_start, landmark_pose
 from facefit.fitting.inputs import (
@@ -288,7 +289,12 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
             frame_detail = None
             if _wants_detail(opts.detail, frame.scan):
                 if detail is None:
-                    detail = FrameDetail(model.mean, model.faces, fitter.subset,
+                    # every unmasked face vertex, not the fit's even subset: ICT's
+                    # held-out scans 0.39-0.63 -> 0.36-0.61 mm RMS (test0 of
+                    # person011_0/_1/_2), for about twice the detail's time a frame
+                    detail = FrameDetail(model.mean, model.faces,
+                                         data_subset(model, fitter.candidates,
+                                                     model.n_vertices),
                                          max_angle_deg=opts.max_angle_deg)
                 frame_detail = detail
             if k + 1 < len(sources) and not ahead.done():

@@ -133,7 +133,7 @@ def with_expression_correctives(fine: FaceModel, fitter: PassFitter, identity: n
     The correctives are formed on ``fine``'s own vertices: a subdivided mesh holds what an
     open mouth does to the chin that its coarse vertices cannot (ICT's bench people with
     landmarks, open mouths, formed on the coarse vertices and interpolated / on the fine
-    ones: 0.48 / 0.54 / 0.49 → 0.47 / 0.50 / 0.43 mm RMS). The model file keeps them as
+    ones: 0.48 / 0.54 / 0.49 → 0.38 / 0.50 / 0.43 mm RMS). The model file keeps them as
     sparse detail beside its coarse bases (:mod:`facefit.models.native`).
     """
     expressive = [k for k, s in enumerate(fitter.states)

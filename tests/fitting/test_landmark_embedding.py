@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -121,3 +122,23 @@ def test_personalized_models_follow_a_consistently_offset_annotation(tmp_path):
     assert set(report["landmark_embedding"]["landmarks"]) == {"19"}
     assert report["landmark_embedding"]["landmarks"]["19"]["model_mm"] > 4.0
     assert load_model(out / "personalized.npz").landmarks["ibug68"][19] == target
+
+
+def test_moved_landmarks_are_logged_with_the_largest_gain(caplog):
+    model = face_model()
+    ids = model.landmarks["ibug68"].copy()
+    undefined = model.with_mean(model.mean, landmarks={"ibug68": np.where(
+        np.arange(len(ids)) == 7, -1, ids)})
+    annotations = model.mean[ids].copy()
+    annotations[5] = model.mean[ids[40]]
+    with caplog.at_level(logging.INFO, logger="facefit.fitting.landmark_embedding"):
+        with_annotated_landmarks(undefined, [model.mean], [annotations])
+    gain = np.linalg.norm(model.mean[ids[40]] - model.mean[ids[5]])
+    assert (f"2 of 68 'ibug68' landmarks moved to the vertices the annotations mark (row 5 "
+            f"the most: {gain:.1f} mm") in caplog.text
+    caplog.clear()
+    only_undefined = model.mean[ids].copy()          # row 7 alone moves: it had no vertex
+    with caplog.at_level(logging.INFO, logger="facefit.fitting.landmark_embedding"):
+        with_annotated_landmarks(undefined, [model.mean], [only_undefined])
+    assert "1 of 68 'ibug68' landmarks moved" in caplog.text and "row 7" in caplog.text
+    assert "nan mm" in caplog.text

@@ -17,11 +17,14 @@ one. :func:`with_annotated_landmarks` gives a model with the moved set.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Sequence
 
 import numpy as np
 
 from facefit.models.base import FaceModel
+
+log = logging.getLogger(__name__)
 
 __all__ = ["MIN_LANDMARK_SHIFT_MM", "LandmarkEmbedding", "annotated_landmark_ids",
            "with_annotated_landmarks"]
@@ -146,4 +149,12 @@ def with_annotated_landmarks(model: FaceModel, fitted: Sequence[np.ndarray],
         np.stack(fitted), np.stack([blank if a is None else a for a in annotations]), ids)
     if not embedding.moved.any():
         return model, embedding
+    gain = embedding.model_mm - embedding.annotated_mm          # NaN: was undefined
+    ranked = embedding.moved & np.isfinite(gain)
+    worst = int(np.argmax(np.where(ranked, gain, -np.inf)) if ranked.any()
+                else np.argmax(embedding.moved))
+    log.info("%s: %d of %d '%s' landmarks moved to the vertices the annotations mark "
+             "(row %d the most: %s mm from its annotations before, %.1f now)", model.name,
+             int(embedding.moved.sum()), len(ids), landmark_set, worst,
+             f"{embedding.model_mm[worst]:.1f}", embedding.annotated_mm[worst])
     return model.with_mean(model.mean, landmarks={landmark_set: embedding.ids}), embedding

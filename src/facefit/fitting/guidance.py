@@ -37,9 +37,12 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 #: Largest median distance (mm) of a scan's automatic lip points from the fitted lips.
-#: Measured after pass 1 on the bench scans: 1.2–5.0 mm where the mouth is right, 10.5 and
-#: 13.2 mm on the two open-mouth scans whose lips ended on the chin.
-MAX_LIP_RESIDUAL_MM = 8.0
+#: Measured after pass 1 on the bench scans: 1.2–5.0 mm where the mouth is right (the worst
+#: scan of each exact-bench person 2.6–4.0), 12.4 and 15.2 mm on ICT person011_0's and _2's
+#: open-mouth scans, whose lips ended on the chin, and 7.9 mm on person011_1's, whose mouth
+#: was half wrong (44 % of its squared error; with the guided retry its RMS went 0.69 →
+#: 0.56 mm, the limit was 8 until then).
+MAX_LIP_RESIDUAL_MM = 6.0
 
 
 class AutomaticLandmarkDetector:

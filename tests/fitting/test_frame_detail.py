@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _synthetic import face_model, person_detail, subdivide
 
-from facefit.fitting.frame_detail import FrameDetail
+from facefit.fitting.frame_detail import INNER_LIP_MM, FrameDetail, detail_vertices
 from facefit.fitting.frame_fit import FrameFitter
 from facefit.fitting.tracking import TrackOptions
 from facefit.geometry.closest import ClosestPoints
@@ -64,3 +64,29 @@ def test_smoothness_must_be_positive(setting):
     model, _, _, _, fitter = setting
     with pytest.raises(ValueError, match="smoothness must be positive, got 0"):
         FrameDetail(model.mean, model.faces, fitter.subset, smoothness=0.0)
+
+
+def test_detail_vertices_are_the_face_and_the_inner_lips():
+    # The default model: every unmasked face vertex, and of the mouth interior (masked in
+    # the fit) only the vertices within INNER_LIP_MM of the lips.
+    import facefit
+    from facefit.fitting.correspondences import candidate_mask
+
+    model = facefit.load_model("default")
+    candidates = candidate_mask(model, TrackOptions().frame_settings().exclude_regions)
+    ids = detail_vertices(model, candidates)
+    face = np.intersect1d(model.regions["face"], np.flatnonzero(candidates))
+    assert np.isin(face, ids).all()
+    inside = model.regions["mouth_interior"]
+    to_lips = np.min(np.linalg.norm(model.mean[inside, None] - model.mean[
+        model.regions["lips"]][None], axis=2), axis=1)
+    chosen = np.isin(inside, ids)
+    assert chosen.any() and not chosen.all()
+    np.testing.assert_array_equal(chosen, to_lips <= INNER_LIP_MM)
+    # a model that names neither region: the face candidates alone
+    synthetic = face_model()
+    plain = np.ones(synthetic.n_vertices, dtype=bool)
+    np.testing.assert_array_equal(detail_vertices(synthetic, plain),
+                                  np.flatnonzero(plain) if "face" not in synthetic.regions
+                                  else np.intersect1d(synthetic.regions["face"],
+                                                      np.flatnonzero(plain)))

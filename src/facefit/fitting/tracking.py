@@ -27,14 +27,13 @@ from facefit._options import KeywordOptions
 from facefit._runtime import with_fitting_runtime
 from facefit.errors import FittingError, InvalidInputError
 from facefit.fitting.correspondences import DEFAULT_EXCLUDED_REGIONS
-from facefit.fitting.frame_detail import FrameDetail
+from facefit.fitting.frame_detail import FrameDetail, detail_vertices
 from facefit.fitting.frame_fit import (
     EXPRESSION_STARTS,
     FrameFitter,
     FrameResult,
     FrameSettings,
     best_start,
-    data_subset,
 )
 from facefit.fitting.initialization import judged_start, landmark_pose
 from facefit.fitting.inputs import (
@@ -289,12 +288,12 @@ def track(model: FaceModel | str | PathLike, frames: Sequence[Scan | str | PathL
             frame_detail = None
             if _wants_detail(opts.detail, frame.scan):
                 if detail is None:
-                    # every unmasked face vertex, not the fit's even subset: ICT's
-                    # held-out scans 0.39-0.63 -> 0.36-0.61 mm RMS (test0 of
-                    # person011_0/_1/_2), for about twice the detail's time a frame
+                    # every unmasked face vertex and the inner lips, not the fit's
+                    # even subset: ICT's held-out scans 0.39-0.63 -> 0.36-0.60 mm RMS
+                    # (test0 of person011_0/_1/_2; person011_2's 0.49 -> 0.38), for
+                    # about twice the detail's time a frame
                     detail = FrameDetail(model.mean, model.faces,
-                                         data_subset(model, fitter.candidates,
-                                                     model.n_vertices),
+                                         detail_vertices(model, fitter.candidates),
                                          max_angle_deg=opts.max_angle_deg)
                 frame_detail = detail
             if k + 1 < len(sources) and not ahead.done():

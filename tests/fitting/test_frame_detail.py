@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from _synthetic import face_model, person_detail, subdivide
 
-from facefit.fitting.frame_detail import INNER_LIP_MM, FrameDetail, detail_vertices
+from facefit.fitting.correspondences import INNER_LIP_MM
+from facefit.fitting.frame_detail import FrameDetail, detail_vertices
 from facefit.fitting.frame_fit import FrameFitter
 from facefit.fitting.tracking import TrackOptions
 from facefit.geometry.closest import ClosestPoints

@@ -19,6 +19,7 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from facefit.geometry.closest import ClosestPoints, paper_distance
 from facefit.geometry.mesh import triangle_areas
@@ -38,6 +39,26 @@ def candidate_mask(model: FaceModel, exclude_regions: Sequence[str]) -> np.ndarr
         if name in model.regions:
             mask[model.regions[name]] = False
     return mask
+
+
+#: Mouth-interior vertices within this distance (mm, on the model's mean) of its ``lips``
+#: region are the inside of the lips, which a funnelled, rolled or open mouth shows the
+#: scanner: data of the fits that take what an expression leaves (the correctives' residual
+#: fields, a tracked mesh's detail). ICT person011_2's held-out test0 (mouthFunnel 0.89),
+#: tracked: 0.482 → 0.375 mm RMS (the whole mouth interior: 0.372). Deeper vertices would
+#: meet the teeth, whose fronts face the opening while the inner lips face each other (the
+#: pairs' normal check).
+INNER_LIP_MM = 6.0
+
+
+def inner_lip_vertices(model: FaceModel, *, margin_mm: float = INNER_LIP_MM) -> np.ndarray:
+    """``(L,)`` ids of the mouth-interior vertices within ``margin_mm`` of the ``lips``
+    region (see :data:`INNER_LIP_MM`); none when the model names neither region."""
+    if "lips" not in model.regions or "mouth_interior" not in model.regions:
+        return np.zeros(0, dtype=np.int64)
+    inside = model.regions["mouth_interior"]
+    distance, _ = cKDTree(model.mean[model.regions["lips"]]).query(model.mean[inside])
+    return inside[distance <= margin_mm]
 
 
 @dataclasses.dataclass

@@ -28,17 +28,17 @@ scan). Every face vertex as data (12.9k) gave 0.339 / 0.288 mm on those scans, a
 :func:`facefit.fitting.tracking.track` uses every unmasked face vertex (8.1k on the
 personalised default model) since its own expression shapes are formed on its fine mesh:
 person011_0 / _1 / _2 test0 0.395 / 0.627 / 0.491 mm with the 4,000, 0.360 / 0.606 / 0.482
-with every one, for 1.9× the time; and the inner lips (:data:`INNER_LIP_MM`).
+with every one, for 1.9× the time; and the inner lips
+(:data:`facefit.fitting.correspondences.INNER_LIP_MM`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from facefit.fitting.correctives import RESIDUAL_MAX_DISTANCE_MM
-from facefit.fitting.correspondences import find_correspondences
+from facefit.fitting.correspondences import find_correspondences, inner_lip_vertices
 from facefit.fitting.energies import detail_operator
 from facefit.fitting.frame_fit import data_subset
 from facefit.fitting.solver import factor_spd
@@ -47,7 +47,7 @@ from facefit.geometry.mesh import vertex_normals
 from facefit.geometry.transforms import Similarity
 from facefit.models.base import FaceModel
 
-__all__ = ["DETAIL_SMOOTHNESS", "INNER_LIP_MM", "FrameDetail", "detail_vertices"]
+__all__ = ["DETAIL_SMOOTHNESS", "FrameDetail", "detail_vertices"]
 
 #: ``ω`` of ``ω ‖L s‖²`` against a data weight of 1 per data vertex (``L`` the
 #: row-normalised cotangent Laplacian). Measured on ICT person011_0's held-out scans (the
@@ -60,24 +60,12 @@ DETAIL_SMOOTHNESS = 1.0
 #: Weight of ``‖s‖²`` (keeps vertices far from any data, e.g. the back of the head, at 0).
 OFFSET_WEIGHT = 1e-3
 
-#: Mouth-interior vertices within this distance (mm, on the model's mean) of its ``lips``
-#: region are data of the detail too: the inside of the lips, which a funnelled or rolled
-#: mouth shows the scanner. ICT person011_2's held-out test0 (mouthFunnel 0.89): 0.482 →
-#: 0.375 mm RMS (every mouth-interior vertex: 0.372); deeper ones would meet the teeth, whose
-#: fronts face the opening while the inner lips face each other (the pairs' normal check).
-INNER_LIP_MM = 6.0
-
-
 def detail_vertices(model: FaceModel, candidates: np.ndarray) -> np.ndarray:
     """Data vertices ``(D,)`` of a model's :class:`FrameDetail`: every vertex of the face
     among ``candidates`` ``(N,)`` bool (the tracking fit's unmasked ones), and the inner
-    lips (:data:`INNER_LIP_MM`) when the model names ``lips`` and ``mouth_interior``."""
-    ids = data_subset(model, candidates, model.n_vertices)
-    if "lips" not in model.regions or "mouth_interior" not in model.regions:
-        return ids
-    inside = model.regions["mouth_interior"]
-    distance, _ = cKDTree(model.mean[model.regions["lips"]]).query(model.mean[inside])
-    return np.union1d(ids, inside[distance <= INNER_LIP_MM])
+    lips (:func:`facefit.fitting.correspondences.inner_lip_vertices`)."""
+    return np.union1d(data_subset(model, candidates, model.n_vertices),
+                      inner_lip_vertices(model))
 
 
 class FrameDetail:

@@ -33,6 +33,7 @@ from facefit.fitting.correspondences import (
     find_correspondences,
     find_coverage_targets,
     fold_point_pairs,
+    inner_lip_vertices,
     mean_vertex_area,
 )
 from facefit.fitting.energies import charbonnier_weights, detail_operator
@@ -268,13 +269,16 @@ class PassFitter:
     def scan_data(self, state: ScanState, samples: CoverageSamples, identity: np.ndarray,
                   offsets: np.ndarray | None, *, max_distance: float,
                   landmark_weight: float, auto_landmark_weight: float = 0.0,
-                  robust_scale: float | None = None) -> ScanData:
-        """Correspondences of one scan at the current point, as the joint step's data."""
+                  robust_scale: float | None = None,
+                  candidates: np.ndarray | None = None) -> ScanData:
+        """Correspondences of one scan at the current point, as the joint step's data
+        (model vertices ``candidates``, ``(N,)`` bool, default the pass's)."""
         o = self.options
         m = self.instance(identity, state.expression, offsets)
         normals = vertex_normals(m, self.model.faces)
         corr = find_correspondences(
-            m, normals, state.pose, state.index, candidates=self.candidates,
+            m, normals, state.pose, state.index,
+            candidates=self.candidates if candidates is None else candidates,
             max_distance=max_distance, median_factor=o.median_factor,
             max_angle_deg=o.max_angle_deg, unsigned_normals=state.scan.is_point_cloud)
         state.last = corr
@@ -422,10 +426,15 @@ class PassFitter:
         Correspondences within ``max_distance`` (mm; never below the pass's final
         threshold), with the pass's normal and border checks, found ``updates`` times:
         each time on the fit plus the field so far, as an ICP does (a surface several mm
-        away is not reached in one step, whose closest points are not yet its own).
+        away is not reached in one step, whose closest points are not yet its own). The
+        inner lips (:func:`facefit.fitting.correspondences.inner_lip_vertices`) have data
+        here, masked as they are in the fit: ICT's open mouths with landmarks 0.38 / 0.50 /
+        0.43 → 0.35 / 0.48 / 0.41 mm RMS (person011_0 / _1 / _2).
         """
         o = self.options
         n = self.model.n_vertices
+        candidates = self.candidates.copy()
+        candidates[inner_lip_vertices(self.model)] = True
         # the Charbonnier weight at zero detail: the quadratic, smoothest limit
         omega = 0.5 * o.regularizer_weight * charbonnier_weights(np.zeros((n, 3)),
                                                                  o.charbonnier_epsilon)
@@ -437,7 +446,7 @@ class PassFitter:
             for _ in range(updates):
                 data = self.scan_data(state, samples, identity, self._offsets(offsets + found),
                                       max_distance=max(max_distance, o.max_distance[1]),
-                                      landmark_weight=landmark_weight)
+                                      landmark_weight=landmark_weight, candidates=candidates)
                 found = normal_offset_step([data], self.operator, self.directions, found,
                                            regularizer_weights=omega,
                                            offset_weight=o.offset_weight)

@@ -8,7 +8,7 @@ from _synthetic import face_model, person_detail, subdivide
 
 from facefit.fitting.correspondences import INNER_LIP_MM
 from facefit.fitting.frame_detail import FrameDetail, detail_vertices
-from facefit.fitting.frame_fit import FrameFitter
+from facefit.fitting.frame_fit import FrameFitter, data_subset
 from facefit.fitting.tracking import TrackOptions
 from facefit.geometry.closest import ClosestPoints
 from facefit.geometry.mesh import vertex_normals
@@ -88,6 +88,4 @@ def test_detail_vertices_are_the_face_and_the_inner_lips():
     synthetic = face_model()
     plain = np.ones(synthetic.n_vertices, dtype=bool)
     np.testing.assert_array_equal(detail_vertices(synthetic, plain),
-                                  np.flatnonzero(plain) if "face" not in synthetic.regions
-                                  else np.intersect1d(synthetic.regions["face"],
-                                                      np.flatnonzero(plain)))
+                                  data_subset(synthetic, plain, synthetic.n_vertices))

@@ -28,7 +28,7 @@ scan). Every face vertex as data (12.9k) gave 0.339 / 0.288 mm on those scans, a
 :func:`facefit.fitting.tracking.track` uses every unmasked face vertex (8.1k on the
 personalised default model) since its own expression shapes are formed on its fine mesh:
 person011_0 / _1 / _2 test0 0.395 / 0.627 / 0.491 mm with the 4,000, 0.360 / 0.606 / 0.482
-with every one, for 1.9× the time; and the inner lips
+with every one, for about twice the time; and the inner lips
 (:data:`facefit.fitting.correspondences.INNER_LIP_MM`).
 """
 

@@ -419,11 +419,15 @@ def _keep_main_components(
     large = (comp_area >= KEEP_COMPONENT_FRACTION * comp_area.max()) | (
         comp_triangles >= KEEP_COMPONENT_TRIANGLES)
     comp_centre = np.stack([np.bincount(labels, weights=v[:, k], minlength=n_comp)
-                            for k in range(3)], 1) / np.maximum(np.bincount(labels), 1)[:, None]
-    inside = np.zeros(n_comp, dtype=bool)
-    for piece in np.flatnonzero(large):  # a few pieces
-        lo, hi = v[labels == piece].min(0), v[labels == piece].max(0)
-        inside |= np.all((comp_centre >= lo) & (comp_centre <= hi), axis=1)
+                            for k in range(3)], 1) / np.maximum(
+        np.bincount(labels, minlength=n_comp), 1)[:, None]
+    lo = np.full((n_comp, 3), np.inf)
+    hi = np.full((n_comp, 3), -np.inf)
+    np.minimum.at(lo, labels, v)
+    np.maximum.at(hi, labels, v)
+    # (pieces, large pieces): each piece's centre inside each large piece's box
+    inside = np.all((comp_centre[:, None] >= lo[large][None])
+                    & (comp_centre[:, None] <= hi[large][None]), axis=2).any(axis=1)
     keep_comp = large | (inside & (comp_area >= KEEP_INSIDE_FRACTION * comp_area.max()))
     keep_v = used & keep_comp[labels]
     n_unused = int((~used).sum())

@@ -418,16 +418,11 @@ def _keep_main_components(
     # camera sees beside a table larger than the head, whose own box is flat), no specks.
     large = (comp_area >= KEEP_COMPONENT_FRACTION * comp_area.max()) | (
         comp_triangles >= KEEP_COMPONENT_TRIANGLES)
-    comp_centre = np.stack([np.bincount(labels, weights=v[:, k], minlength=n_comp)
-                            for k in range(3)], 1) / np.maximum(
-        np.bincount(labels, minlength=n_comp), 1)[:, None]
-    lo = np.full((n_comp, 3), np.inf)
-    hi = np.full((n_comp, 3), -np.inf)
-    np.minimum.at(lo, labels, v)
-    np.maximum.at(hi, labels, v)
+    lo, hi, centre = (np.full((n_comp, 3), x) for x in (np.inf, -np.inf, 0.0))
+    np.minimum.at(lo, labels, v), np.maximum.at(hi, labels, v), np.add.at(centre, labels, v)
+    centre /= np.maximum(np.bincount(labels, minlength=n_comp), 1)[:, None]
     # (pieces, large pieces): each piece's centre inside each large piece's box
-    inside = np.all((comp_centre[:, None] >= lo[large][None])
-                    & (comp_centre[:, None] <= hi[large][None]), axis=2).any(axis=1)
+    inside = np.all((centre[:, None] >= lo[large]) & (centre[:, None] <= hi[large]), 2).any(1)
     keep_comp = large | (inside & (comp_area >= KEEP_INSIDE_FRACTION * comp_area.max()))
     keep_v = used & keep_comp[labels]
     n_unused = int((~used).sum())
